@@ -1,0 +1,37 @@
+# Set-up and the two documented entry points: `make demo` and `make test`.
+VENV ?= .venv
+PYTHON ?= python3
+BIN := $(VENV)/bin
+
+.PHONY: setup demo test test-slow bench llvm clean
+
+setup: llvm $(VENV)/.installed
+
+# Dr.Jit's LLVM backend needs libLLVM >= 17 (Debian 12 ships 15, which aborts).
+llvm:
+	@if ldconfig -p | grep -Eq 'libLLVM(-1[7-9]|-[2-9][0-9]|\.so\.(1[7-9]|[2-9][0-9]))'; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing libllvm19 for Dr.Jit's LLVM backend"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19 >/dev/null; \
+	else echo "Dr.Jit needs libLLVM >= 17: run 'sudo apt-get install libllvm19' (or your system's equivalent)"; exit 1; fi
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q -e '.[test,bench]'
+	touch $@
+
+demo: setup
+	$(BIN)/sdfrender doctor
+	$(BIN)/sdfrender prepare scenes/meshes --out out/demo/data
+
+test: setup
+	$(BIN)/python -m pytest
+
+test-slow: setup
+	$(BIN)/python -m pytest -m slow
+
+bench: setup
+	$(BIN)/python bench/prepare.py
+
+clean:
+	rm -rf $(VENV) out

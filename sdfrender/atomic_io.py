@@ -1,0 +1,54 @@
+"""Write files so that a crash or Ctrl-C never leaves a half-written one.
+
+Everything is written to ``<name>.tmp-<pid><suffix>`` beside the target and
+renamed over it; leftovers of interrupted runs are found by
+:func:`stale_temporaries`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Iterator
+
+import numpy as np
+
+TEMP_MARK = ".tmp-"
+
+
+def temporary_path(path: Path) -> Path:
+    return path.with_name(f"{path.stem}{TEMP_MARK}{os.getpid()}{path.suffix}")
+
+
+@contextmanager
+def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary beside ``path``; rename it over ``path`` only on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = temporary_path(path)
+    try:
+        with open(temporary, mode) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def write_json(path: Path | str, data) -> None:
+    with atomic_open(path, "w") as handle:
+        json.dump(data, handle, indent=2, sort_keys=False)
+        handle.write("\n")
+
+
+def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+
+
+def stale_temporaries(folder: Path) -> list[Path]:
+    """Temporaries left behind by interrupted writes below ``folder``."""
+    return [path for path in folder.rglob(f"*{TEMP_MARK}*") if path.is_file()]

@@ -1,0 +1,100 @@
+"""The ``sdfrender`` command: each subcommand parses, builds its config and calls one function."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+from .config_cli import add_arguments, from_arguments
+
+EXIT_OK, EXIT_FAILURES, EXIT_USAGE = 0, 1, 2
+
+
+def doctor_command(args: argparse.Namespace) -> int:
+    from .doctor import run_checks
+
+    checks = run_checks()
+    for check in checks:
+        print(f"{'ok' if check.ok else 'FAIL':>4}  {check.name:<13} {check.detail}")
+    failed = [check for check in checks if not check.ok]
+    if failed:
+        print(f"sdfrender doctor: {len(failed)} problem(s): {failed[0].detail}", file=sys.stderr)
+        return EXIT_FAILURES
+    print("everything needed is in place")
+    return EXIT_OK
+
+
+def prepare_command(args: argparse.Namespace) -> int:
+    from .prepare import PrepareConfig, prepare_dataset
+
+    config = from_arguments(PrepareConfig, args)
+    summary = prepare_dataset(config, progress=not args.quiet)
+    print(
+        f"prepared {summary.prepared} shapes, {summary.skipped} already done, {summary.failed} failed; "
+        f"dataset in {config.out}"
+    )
+    for failure in summary.failures:
+        print(f"  failed: {failure}", file=sys.stderr)
+    return EXIT_FAILURES if summary.failed else EXIT_OK
+
+
+def slice_command(args: argparse.Namespace) -> int:
+    from .sdf_slice import write_slice
+
+    sdf = write_slice(args.mesh, args.out, args.axis, args.offset, args.resolution)
+    print(f"wrote {args.out} ({(sdf < 0).mean():.1%} of the slice inside)")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .prepare import PrepareConfig
+
+    parser = argparse.ArgumentParser(
+        prog="sdfrender",
+        description="Prepare, train, reconstruct, render and evaluate neural signed-distance shape models.",
+    )
+    parser.add_argument("--version", action="version", version=f"sdfrender {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    doctor = commands.add_parser("doctor", help="check versions, Dr.Jit's LLVM backend and a smoke render")
+    doctor.set_defaults(run=doctor_command)
+
+    prepare = commands.add_parser(
+        "prepare",
+        help="normalize meshes and sample signed distances into a DeepSDF-style dataset",
+        description="Normalize meshes to the unit sphere, sample exact signed distances (signs from generalized "
+        "winding numbers, robust to open part-soup meshes), surface points and splits. Resumable.",
+    )
+    add_arguments(prepare, PrepareConfig)
+    prepare.add_argument("--quiet", action="store_true", help="no progress bar")
+    prepare.set_defaults(run=prepare_command)
+
+    slicer = commands.add_parser(
+        "slice", help="write a PNG cross-section of a mesh's signed distance (to check signs by eye)"
+    )
+    slicer.add_argument("mesh", type=Path, help="mesh file; it is normalized to the unit sphere as prepare does")
+    slicer.add_argument("--out", type=Path, required=True, help="PNG to write")
+    slicer.add_argument("--axis", choices=["x", "y", "z"], default="z", help="axis normal to the plane (default: z)")
+    slicer.add_argument("--offset", type=float, default=0.0, help="plane position along the axis (default: 0)")
+    slicer.add_argument("--resolution", type=int, default=256, help="pixels per side (default: 256)")
+    slicer.set_defaults(run=slice_command)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .doctor import EnvironmentProblem
+    from .mesh_loading import MeshError
+    from .prepare import PrepareError
+    from .splits import SplitError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (EnvironmentProblem, MeshError, PrepareError, SplitError) as error:
+        print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"sdfrender {args.command}: interrupted; run it again to resume", file=sys.stderr)
+        return 130

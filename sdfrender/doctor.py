@@ -1,0 +1,105 @@
+"""``sdfrender doctor``: is this machine able to run sdfrender, and if not, what to install.
+
+Dr.Jit's LLVM backend is the part that fails in practice (DESIGN.md §5): with
+libLLVM older than 17 its kernels abort the whole process
+(``LLVM ERROR: Cannot select: fmaximum``), and a wrong ``DRJIT_LIBLLVM_PATH``
+disables the backend silently. :func:`require_llvm_backend` checks that
+without launching a kernel; commands that use Dr.Jit call it first.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import dataclass
+
+MIN_LLVM_MAJOR = 17
+INSTALL_HINT = "install libLLVM 17 or newer (Debian/Ubuntu: 'apt-get install libllvm19')"
+
+
+class EnvironmentProblem(RuntimeError):
+    """The machine cannot run a part of sdfrender; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    ok: bool
+    detail: str
+
+
+def llvm_backend_problem() -> str | None:
+    """Why Dr.Jit's LLVM backend cannot be used here, or None when it can."""
+    import drjit as dr
+
+    custom_path = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if not dr.has_backend(dr.JitBackend.LLVM):
+        if custom_path:
+            return f"Dr.Jit could not load LLVM from DRJIT_LIBLLVM_PATH={custom_path}; fix or unset it, or {INSTALL_HINT}"
+        return f"Dr.Jit found no usable libLLVM; {INSTALL_HINT}"
+    major = dr.detail.llvm_version()[0]
+    if major < MIN_LLVM_MAJOR:
+        where = f" (from DRJIT_LIBLLVM_PATH={custom_path})" if custom_path else ""
+        return f"Dr.Jit loaded libLLVM {major}{where}, which aborts on fmaximum; {INSTALL_HINT}"
+    return None
+
+
+def require_llvm_backend() -> None:
+    """Raise :class:`EnvironmentProblem` unless Dr.Jit's LLVM backend is safe to use."""
+    problem = llvm_backend_problem()
+    if problem:
+        raise EnvironmentProblem(problem)
+
+
+def smoke_render(resolution: int = 32) -> tuple[float, float]:
+    """Render a unit sphere's depth at distance 3 on ``llvm_ad_rgb``; return (centre depth, seconds)."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    start = time.perf_counter()
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "aov", "aovs": "dd.y:depth"},
+        "sensor": {
+            "type": "perspective",
+            "fov": 30,
+            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
+            "sampler": {"type": "stratified", "sample_count": 1, "jitter": False},
+            "film": {"type": "hdrfilm", "width": resolution, "height": resolution, "rfilter": {"type": "box"}},
+        },
+        "sphere": {"type": "sphere", "radius": 1.0},
+    })
+    image = mi.render(scene, spp=1).numpy()
+    centre = float(image[resolution // 2, resolution // 2, 0])
+    return centre, time.perf_counter() - start
+
+
+def run_checks() -> list[Check]:
+    """Versions, threads and a smoke render; the render only when LLVM is safe."""
+    import drjit as dr
+    import mitsuba as mi
+    import torch
+
+    checks = [
+        Check("python", True, f"{platform.python_version()} ({platform.machine()})"),
+        Check("torch", True, f"{torch.__version__}, {torch.get_num_threads()} threads, cuda available: {torch.cuda.is_available()}"),
+        Check("drjit", True, f"{dr.__version__}, {dr.thread_count()} threads"),
+        Check("mitsuba", True, f"{mi.__version__}, variants: {', '.join(mi.variants())}"),
+        Check("cpu cores", True, str(os.cpu_count())),
+    ]
+    problem = llvm_backend_problem()
+    if problem:
+        return checks + [Check("llvm backend", False, problem), Check("smoke render", False, "skipped: no safe LLVM backend")]
+    version = ".".join(map(str, dr.detail.llvm_version()))
+    checks.append(Check("llvm backend", True, f"libLLVM {version}"))
+    if "llvm_ad_rgb" not in mi.variants():
+        return checks + [Check("smoke render", False, "mitsuba has no llvm_ad_rgb variant; reinstall mitsuba from PyPI")]
+    try:
+        depth, seconds = smoke_render()
+    except Exception as error:
+        return checks + [Check("smoke render", False, f"llvm_ad_rgb render failed: {error}")]
+    expected = 2.0  # camera at distance 3 from the centre of a unit sphere
+    ok = abs(depth - expected) < 0.02
+    checks.append(Check("smoke render", ok, f"llvm_ad_rgb sphere depth {depth:.4f} (expected ~{expected}), {seconds:.2f} s"))
+    return checks

@@ -1,0 +1,227 @@
+"""``sdfrender prepare``: turn meshes into a DeepSDF-compatible dataset.
+
+Per shape: normalize to the unit sphere, orient the faces, sample signed
+distances and surface points, write the normalized mesh. Shapes run in
+parallel worker processes; every file is written atomically and the manifest
+``prepare.json`` is rewritten after each shape, so an interrupted run resumes
+where it stopped and a failed mesh never leaves partial output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .atomic_io import atomic_open, stale_temporaries, write_json, write_npz
+from .config_cli import option
+from .dataset_layout import DatasetLayout
+from .mesh_loading import MeshError, TriangleMesh, load_mesh
+from .mesh_sources import ShapeSource, find_shapes
+from .normalization import Normalization
+from .sdf_samples import SamplingConfig, sample_sdf, sample_surface
+from .signed_distance import orient_faces
+from .splits import SplitError, random_split, read_split, split_document
+
+MANIFEST_VERSION = 1
+
+
+class PrepareError(RuntimeError):
+    """A problem with the whole run (not one mesh), with a one-line message."""
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    sources: list[Path] = option(help="mesh files, folders of meshes (class = folder name) or a ShapeNetCore v2 tree", positional=True)
+    out: Path = option(help="dataset folder to write (created; an existing one is resumed)")
+    sampling: SamplingConfig = SamplingConfig()
+    workers: int = option(os.cpu_count() or 1, "parallel worker processes")
+    test_fraction: float = option(0.2, "fraction of each class held out in splits/test.json")
+    seed: int = option(0, "seed of the samples and of the train/test split")
+    split_file: list[Path] = option([], "DeepSDF split file(s) to use instead of a random split; only listed shapes are prepared")
+    dataset_name: str = option("", "dataset key inside the split files (default: the --out folder's name)")
+    overwrite: bool = option(False, "redo every shape, even finished ones, and accept changed sampling settings")
+
+
+@dataclass
+class PrepareSummary:
+    prepared: int = 0
+    skipped: int = 0
+    failures: list[str] | None = None
+
+    @property
+    def failed(self) -> int:
+        return len(self.failures or [])
+
+
+def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSummary:
+    """Prepare every shape of ``config.sources`` into ``config.out``; return what happened."""
+    layout = DatasetLayout(Path(config.out))
+    shapes, source_errors = find_shapes(config.sources)
+    listed = _listed_shapes(config.split_file)
+    if listed is not None:
+        missing = sorted(set(listed) - {shape.shape_id for shape in shapes})
+        if missing:
+            print(f"warning: {len(missing)} shapes in the split files were not found, e.g. {missing[0]}", file=sys.stderr)
+        shapes = [shape for shape in shapes if shape.shape_id in set(listed)]
+    manifest = _open_manifest(layout, config)
+    for temporary in stale_temporaries(layout.root):
+        temporary.unlink()
+
+    summary = PrepareSummary(failures=[str(error) for error in source_errors])
+    for error in source_errors:
+        print(f"error: {error}", file=sys.stderr)
+    todo = [shape for shape in shapes if config.overwrite or not _is_finished(layout, manifest, shape)]
+    summary.skipped = len(shapes) - len(todo)
+    if summary.skipped:
+        print(f"{summary.skipped} shapes already prepared in {layout.root}, skipping them")
+
+    for record in _run_jobs(todo, layout, config, progress):
+        manifest["shapes"][record["shape_id"]] = record
+        write_json(layout.manifest, manifest)
+        if record["status"] == "ok":
+            summary.prepared += 1
+        else:
+            summary.failures.append(record["error"])
+
+    _write_splits(layout, manifest, config, listed)
+    return summary
+
+
+def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed: int) -> dict:
+    """Prepare one shape; return its manifest record (never raises for bad meshes)."""
+    layout = DatasetLayout(root)
+    record = {"shape_id": shape.shape_id, "source": str(shape.path)}
+    start = time.perf_counter()
+    try:
+        mesh = load_mesh(shape.path)
+        loaded = time.perf_counter()
+        normalization = Normalization.fit(mesh.vertices)
+        mesh = orient_faces(TriangleMesh(normalization.apply(mesh.vertices), mesh.faces))
+        rng = np.random.default_rng([seed, zlib.crc32(shape.shape_id.encode())])
+        surface_points, surface_normals = sample_surface(mesh, sampling.surface_samples, rng)
+        pos, neg = sample_sdf(mesh, sampling, rng)
+        sampled = time.perf_counter()
+        write_npz(layout.normalization(shape.shape_id), **normalization.to_npz_dict())
+        write_npz(layout.surface(shape.shape_id), points=surface_points.astype(np.float32), normals=surface_normals.astype(np.float32))
+        _write_ply(layout.mesh(shape.shape_id), mesh)
+        write_npz(layout.samples(shape.shape_id), pos=pos, neg=neg)
+    except MeshError as error:
+        return {**record, "status": "failed", "error": str(error)}
+    except Exception as error:  # an unexpected failure of one mesh must not stop the others
+        return {**record, "status": "failed", "error": f"{shape.path}: {type(error).__name__}: {error}".splitlines()[0]}
+    import trimesh
+
+    return {
+        **record,
+        "status": "ok",
+        "vertices": int(len(mesh.vertices)),
+        "faces": int(len(mesh.faces)),
+        "watertight": bool(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).is_watertight),
+        "pos": int(len(pos)),
+        "neg": int(len(neg)),
+        "surface_samples": int(len(surface_points)),
+        "seconds": {
+            "load": round(loaded - start, 3),
+            "sample": round(sampled - loaded, 3),
+            "total": round(time.perf_counter() - start, 3),
+        },
+    }
+
+
+def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareConfig, progress: bool):
+    from tqdm import tqdm
+
+    workers = max(1, min(config.workers, len(todo)))
+    bar = tqdm(total=len(todo), desc="prepare", unit="shape", disable=not progress or not todo, file=sys.stderr)
+    failed = 0
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(max(1, (os.cpu_count() or 1) // workers),),
+    ) as pool:
+        futures = {pool.submit(prepare_shape, shape, layout.root, config.sampling, config.seed): shape for shape in todo}
+        try:
+            for future in as_completed(futures):
+                record = future.result()
+                if record["status"] != "ok":
+                    failed += 1
+                    bar.write(f"error: {record['error']}", file=sys.stderr)
+                bar.update()
+                bar.set_postfix(failed=failed)
+                yield record
+        except KeyboardInterrupt:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    bar.close()
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["IGL_NUM_THREADS"] = str(threads)  # read by libigl on first use
+
+
+def _write_ply(path: Path, mesh: TriangleMesh) -> None:
+    import trimesh
+
+    data = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="ply")
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
+
+
+def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> bool:
+    record = manifest["shapes"].get(shape.shape_id, {})
+    return record.get("status") == "ok" and all(path.is_file() for path in layout.shape_files(shape.shape_id))
+
+
+def _settings(config: PrepareConfig) -> dict:
+    return {"sampling": config.sampling.to_dict(), "seed": config.seed}
+
+
+def _open_manifest(layout: DatasetLayout, config: PrepareConfig) -> dict:
+    fresh = {"version": MANIFEST_VERSION, "settings": _settings(config), "shapes": {}}
+    if not layout.manifest.exists():
+        return fresh
+    try:
+        manifest = json.loads(layout.manifest.read_text())
+        previous = manifest["settings"]
+        manifest["shapes"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise PrepareError(f"{layout.manifest}: unreadable manifest; delete it or use another --out") from None
+    if previous != _settings(config):
+        if not config.overwrite:
+            raise PrepareError(
+                f"{layout.root} was prepared with other settings ({previous}); use another --out or pass --overwrite"
+            )
+        return fresh
+    return manifest
+
+
+def _listed_shapes(split_files: list[Path]) -> list[str] | None:
+    if not split_files:
+        return None
+    try:
+        return [shape_id for path in split_files for shape_id in read_split(path)]
+    except SplitError as error:
+        raise PrepareError(str(error)) from None
+
+
+def _write_splits(layout: DatasetLayout, manifest: dict, config: PrepareConfig, listed: list[str] | None) -> None:
+    ready = sorted(shape_id for shape_id, record in manifest["shapes"].items() if record["status"] == "ok")
+    dataset = config.dataset_name or layout.root.resolve().name
+    if listed is not None:
+        for path in config.split_file:
+            keep = [shape_id for shape_id in read_split(path) if shape_id in set(ready)]
+            write_json(layout.split(Path(path).stem), split_document(dataset, keep))
+        return
+    train, test = random_split(ready, config.test_fraction, config.seed)
+    write_json(layout.split("train"), split_document(dataset, train))
+    write_json(layout.split("test"), split_document(dataset, test))

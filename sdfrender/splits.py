@@ -1,0 +1,57 @@
+"""DeepSDF split files: ``{"<dataset>": {"<class>": ["<id>", ...]}}``."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+class SplitError(ValueError):
+    """A split file that cannot be read, with a one-line reason."""
+
+
+def split_document(dataset: str, shape_ids: list[str]) -> dict:
+    by_class: dict[str, list[str]] = defaultdict(list)
+    for shape_id in sorted(shape_ids):
+        shape_class, name = shape_id.split("/", 1)
+        by_class[shape_class].append(name)
+    return {dataset: dict(by_class)}
+
+
+def random_split(shape_ids: list[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Seeded train/test split, per class, so every class with 2+ shapes has a test shape."""
+    train, test = [], []
+    by_class: dict[str, list[str]] = defaultdict(list)
+    for shape_id in sorted(shape_ids):
+        by_class[shape_id.split("/", 1)[0]].append(shape_id)
+    for index, shape_class in enumerate(sorted(by_class)):
+        members = by_class[shape_class]
+        order = np.random.default_rng([seed, index]).permutation(len(members))
+        test_count = int(round(test_fraction * len(members)))
+        if test_fraction > 0 and len(members) >= 2:
+            test_count = min(max(test_count, 1), len(members) - 1)
+        test += [members[i] for i in order[:test_count]]
+        train += [members[i] for i in order[test_count:]]
+    return sorted(train), sorted(test)
+
+
+def read_split(path: Path | str) -> list[str]:
+    """The shape ids a DeepSDF split file lists (all datasets merged)."""
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SplitError(f"{path}: no such split file") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise SplitError(f"{path}: not a readable JSON split file ({error})") from None
+    shape_ids = []
+    if not isinstance(document, dict):
+        raise SplitError(f'{path}: expected {{"<dataset>": {{"<class>": ["<id>", ...]}}}}')
+    for classes in document.values():
+        if not isinstance(classes, dict) or not all(isinstance(ids, list) for ids in classes.values()):
+            raise SplitError(f'{path}: expected {{"<dataset>": {{"<class>": ["<id>", ...]}}}}')
+        shape_ids += [f"{shape_class}/{name}" for shape_class, ids in classes.items() for name in ids]
+    return shape_ids
