@@ -29,7 +29,7 @@ from .mesh_sources import ShapeSource, find_shapes
 from .normalization import Normalization
 from .sdf_samples import SamplingConfig, sample_sdf, sample_surface
 from .signed_distance import orient_faces
-from .splits import SplitError, random_split, read_split, split_document
+from .splits import keep_shapes, random_split, read_split, split_document, split_shape_ids
 
 MANIFEST_VERSION = 1
 
@@ -208,20 +208,16 @@ def _open_manifest(layout: DatasetLayout, config: PrepareConfig) -> dict:
 def _listed_shapes(split_files: list[Path]) -> list[str] | None:
     if not split_files:
         return None
-    try:
-        return [shape_id for path in split_files for shape_id in read_split(path)]
-    except SplitError as error:
-        raise PrepareError(str(error)) from None
+    return [shape_id for path in split_files for shape_id in split_shape_ids(read_split(path))]
 
 
 def _write_splits(layout: DatasetLayout, manifest: dict, config: PrepareConfig, listed: list[str] | None) -> None:
     ready = sorted(shape_id for shape_id, record in manifest["shapes"].items() if record["status"] == "ok")
-    dataset = config.dataset_name or layout.root.resolve().name
     if listed is not None:
         for path in config.split_file:
-            keep = [shape_id for shape_id in read_split(path) if shape_id in set(ready)]
-            write_json(layout.split(Path(path).stem), split_document(dataset, keep))
+            write_json(layout.split(Path(path).stem), keep_shapes(read_split(path), set(ready)))
         return
+    dataset = config.dataset_name or layout.root.resolve().name
     train, test = random_split(ready, config.test_fraction, config.seed)
     write_json(layout.split("train"), split_document(dataset, train))
     write_json(layout.split("test"), split_document(dataset, test))

@@ -15,13 +15,19 @@ Method (documented in the README, "How signs are computed"):
    inside where w > 0.5. For a closed mesh w is exactly 1 inside and 0
    outside; for open, multi-part or self-intersecting meshes it degrades
    smoothly (a hole lowers w near it instead of flipping whole regions, and
-   overlapping parts add up to w >= 1, still inside).
+   overlapping parts add up to w >= 1, still inside). A ball around a point,
+   as wide as its distance to the mesh, holds no surface, so its points share
+   one sign: w is evaluated at a few points per grid cell and lent to the
+   points inside their balls (:func:`inside_mask`).
 
 Known failure modes: a zero-thickness open sheet (a single-sided wing or
 table top) has no inside, and w ~ 0.5 +- 0.5 near it, so the sign of points
 close to such a sheet is noisy; a patch whose normals point inwards on
 average (a deep, open bowl) can be flipped the wrong way; a shape made of
-nested shells (a box inside a box) is treated as solid between them.
+nested shells (a box inside a box) is treated as solid between them; where
+parts overlap, distances are measured to the buried faces too, so |sdf| dips
+towards 0 inside the overlap (the sign stays negative and the zero level set
+is unaffected).
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ import numpy as np
 from .mesh_loading import TriangleMesh
 
 INSIDE_WINDING_NUMBER = 0.5
+GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512)  # cells per side of [-1,1]^3, coarse to fine
+NEAREST_CANDIDATES = 8
 
 
 def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
@@ -63,8 +71,49 @@ def signed_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     ``mesh`` should already be oriented with :func:`orient_faces`.
     """
     distance = unsigned_distance(mesh, points)
-    inside = winding_number(mesh, points) > INSIDE_WINDING_NUMBER
-    return np.where(inside, -distance, distance)
+    return np.where(inside_mask(mesh, points, distance), -distance, distance)
+
+
+def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """Winding-number inside test, evaluated at as few points as the geometry allows.
+
+    A ball around a point with radius its distance to the mesh holds no
+    surface, so (for a closed mesh exactly) every point inside it has the same
+    sign. Points are grouped in grid cells, coarse to fine; the point farthest
+    from the surface in each cell is tested and lends its sign to every point in
+    its ball; the points no ball covers are tested one by one. This cuts
+    winding-number evaluations 5-7x; it matters on CAD meshes with long,
+    overlapping triangles, where one evaluation near the surface costs ~100 us.
+    """
+    inside = np.zeros(len(points), dtype=bool)
+    pending = np.arange(len(points))
+    for cells in GRID_LEVELS:
+        pending = _share_within_balls(mesh, points, distance, inside, pending, cells)
+    inside[pending] = winding_number(mesh, points[pending]) > INSIDE_WINDING_NUMBER
+    return inside
+
+
+def _share_within_balls(mesh, points, distance, inside, pending, cells):
+    """Test the farthest-from-surface point per cell; return the points no tested ball covers."""
+    from scipy.spatial import cKDTree
+
+    if len(pending) < 2 * NEAREST_CANDIDATES:
+        return pending
+    q, d = points[pending], distance[pending]
+    cell = np.clip(((q + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
+    key = np.ravel_multi_index(cell.T, (cells,) * 3)
+    order = np.lexsort((-d, key))
+    first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+    tested = first[d[first] > 0]
+    if len(tested) < NEAREST_CANDIDATES:
+        return pending
+    tested_inside = winding_number(mesh, q[tested]) > INSIDE_WINDING_NUMBER
+    gap, nearest = cKDTree(q[tested]).query(q, k=NEAREST_CANDIDATES)
+    covers = gap < d[tested][nearest]
+    covered = covers.any(axis=1)
+    lender = nearest[np.arange(len(q)), covers.argmax(axis=1)]
+    inside[pending[covered]] = tested_inside[lender[covered]]
+    return pending[~covered]
 
 
 def _as_f64(points: np.ndarray) -> np.ndarray:

@@ -38,8 +38,8 @@ def random_split(shape_ids: list[str], test_fraction: float, seed: int) -> tuple
     return sorted(train), sorted(test)
 
 
-def read_split(path: Path | str) -> list[str]:
-    """The shape ids a DeepSDF split file lists (all datasets merged)."""
+def read_split(path: Path | str) -> dict:
+    """A validated DeepSDF split document."""
     path = Path(path)
     try:
         document = json.loads(path.read_text())
@@ -47,11 +47,23 @@ def read_split(path: Path | str) -> list[str]:
         raise SplitError(f"{path}: no such split file") from None
     except (OSError, json.JSONDecodeError) as error:
         raise SplitError(f"{path}: not a readable JSON split file ({error})") from None
-    shape_ids = []
-    if not isinstance(document, dict):
+    valid = isinstance(document, dict) and all(
+        isinstance(classes, dict) and all(isinstance(ids, list) for ids in classes.values())
+        for classes in document.values()
+    )
+    if not valid:
         raise SplitError(f'{path}: expected {{"<dataset>": {{"<class>": ["<id>", ...]}}}}')
-    for classes in document.values():
-        if not isinstance(classes, dict) or not all(isinstance(ids, list) for ids in classes.values()):
-            raise SplitError(f'{path}: expected {{"<dataset>": {{"<class>": ["<id>", ...]}}}}')
-        shape_ids += [f"{shape_class}/{name}" for shape_class, ids in classes.items() for name in ids]
-    return shape_ids
+    return document
+
+
+def split_shape_ids(document: dict) -> list[str]:
+    """The shape ids a split document lists, all datasets merged."""
+    return [f"{shape_class}/{name}" for classes in document.values() for shape_class, ids in classes.items() for name in ids]
+
+
+def keep_shapes(document: dict, shape_ids: set[str]) -> dict:
+    """The split document restricted to ``shape_ids``, dataset keys unchanged."""
+    return {
+        dataset: {cls: [name for name in ids if f"{cls}/{name}" in shape_ids] for cls, ids in classes.items()}
+        for dataset, classes in document.items()
+    }

@@ -1,0 +1,85 @@
+"""Signed distances: exact distances, and signs robust to open, multi-part, misoriented meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sdfrender.mesh_loading import TriangleMesh, load_mesh
+from sdfrender.normalization import Normalization
+from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
+from sdfrender.signed_distance import inside_mask, orient_faces, signed_distance, unsigned_distance, winding_number
+
+from .geometry import brute_force_distance, icosphere
+
+WATERTIGHT = [
+    "single/bunny.off", "single/spot.obj", "single/armadillo.off", "single/cow.obj", "single/fandisk.obj",
+    "single/homer.obj", "single/fertility.off", "single/horse.ply", "cc0/spot.obj", "cc0/bob.obj",
+]
+
+
+def normalized(path) -> TriangleMesh:
+    mesh = load_mesh(path)
+    return TriangleMesh(Normalization.fit(mesh.vertices).apply(mesh.vertices), mesh.faces)
+
+
+def exact_inside(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
+    """Exact generalized winding number of the mesh as given (no reorientation): |w| = 1 inside a closed mesh."""
+    import igl
+
+    return np.abs(igl.winding_number(mesh.vertices, mesh.faces, points)) > 0.5
+
+
+@pytest.mark.parametrize("name", WATERTIGHT)
+def test_signs_match_exact_inside_test_on_watertight_meshes(shared_data, name):
+    mesh = normalized(shared_data / name)
+    points = sample_sdf_points(mesh, SamplingConfig(samples=20_000), np.random.default_rng(1))
+    sdf = signed_distance(orient_faces(mesh), points)
+    checked = np.abs(sdf) > 1e-3
+    subset = np.flatnonzero(checked)[:: max(1, checked.sum() // 5000)]
+    agreement = np.mean((sdf[subset] < 0) == exact_inside(mesh, points[subset]))
+    assert agreement >= 0.999, f"{name}: only {agreement:.4%} of signs agree with the exact inside test"
+
+
+@pytest.mark.parametrize("name", ["cc0/bob.obj", "single/fandisk.obj", "shapes/airplane/psb_1151.obj"])
+def test_distances_match_brute_force_search(shared_data, name):
+    mesh = normalized(shared_data / name)
+    points = sample_sdf_points(mesh, SamplingConfig(samples=400), np.random.default_rng(2))
+    np.testing.assert_allclose(unsigned_distance(mesh, points), brute_force_distance(points, mesh), atol=1e-5, rtol=0)
+
+
+def test_inconsistent_winding_is_repaired():
+    sphere = icosphere(0.5)
+    flipped = sphere.faces.copy()
+    chosen = np.random.default_rng(0).random(len(flipped)) < 0.5
+    flipped[chosen] = flipped[chosen][:, ::-1]
+    points = np.random.default_rng(1).uniform(-1, 1, (5000, 3))
+    sdf = signed_distance(orient_faces(TriangleMesh(sphere.vertices, flipped)), points)
+    inverted = signed_distance(orient_faces(TriangleMesh(sphere.vertices, sphere.faces[:, ::-1])), points)
+    truth = np.linalg.norm(points, axis=1) < 0.5
+    assert np.mean((sdf < 0) == truth) > 0.999
+    assert np.mean((inverted < 0) == truth) > 0.999
+
+
+def test_holes_and_overlapping_parts_keep_signs():
+    """An open sphere (faces removed) and two interpenetrating spheres: a part soup in miniature."""
+    a, b = icosphere(0.4, centre=(-0.2, 0, 0)), icosphere(0.4, centre=(0.2, 0, 0))
+    faces_b = b.faces + len(a.vertices)
+    keep = np.ones(len(faces_b), bool)
+    keep[:12] = False  # a hole in the second sphere
+    soup = TriangleMesh(np.concatenate([a.vertices, b.vertices]), np.concatenate([a.faces, faces_b[keep]]))
+    points = np.random.default_rng(3).uniform(-0.8, 0.8, (8000, 3))
+    inside = (np.linalg.norm(points - [-0.2, 0, 0], axis=1) < 0.4) | (np.linalg.norm(points - [0.2, 0, 0], axis=1) < 0.4)
+    sdf = signed_distance(orient_faces(soup), points)
+    far_from_surface = np.abs(sdf) > 0.02
+    assert np.mean((sdf < 0)[far_from_surface] == inside[far_from_surface]) > 0.995
+
+
+@pytest.mark.parametrize("name", ["shapes/airplane/psb_1173.obj", "shapes/chair/psb_786.obj", "cc0/bob.obj"])
+def test_signs_shared_within_empty_balls_equal_direct_winding_numbers(shared_data, name):
+    mesh = orient_faces(normalized(shared_data / name))
+    points = sample_sdf_points(mesh, SamplingConfig(samples=30_000), np.random.default_rng(4))
+    distance = unsigned_distance(mesh, points)
+    direct = winding_number(mesh, points) > 0.5
+    shared = inside_mask(mesh, points, distance)
+    assert np.mean(shared == direct) >= 0.9995
