@@ -15,7 +15,7 @@ import sys
 import time
 import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -55,16 +55,18 @@ class PrepareConfig:
 class PrepareSummary:
     prepared: int = 0
     skipped: int = 0
-    failures: list[str] | None = None
+    failures: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> int:
-        return len(self.failures or [])
+        return len(self.failures)
 
 
 def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSummary:
     """Prepare every shape of ``config.sources`` into ``config.out``; return what happened."""
     layout = DatasetLayout(Path(config.out))
+    if layout.root.exists() and not layout.root.is_dir():
+        raise PrepareError(f"{layout.root}: --out must be a folder, and this is a file")
     shapes, source_errors = find_shapes(config.sources)
     listed = _listed_shapes(config.split_file)
     if listed is not None:

@@ -37,8 +37,7 @@ import numpy as np
 from .mesh_loading import TriangleMesh
 
 INSIDE_WINDING_NUMBER = 0.5
-GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512)  # cells per side of [-1,1]^3, coarse to fine
-NEAREST_CANDIDATES = 8
+GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512, 1024)  # cells per side of [-1,1]^3, coarse to fine
 
 
 def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
@@ -80,10 +79,11 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
     A ball around a point with radius its distance to the mesh holds no
     surface, so (for a closed mesh exactly) every point inside it has the same
     sign. Points are grouped in grid cells, coarse to fine; the point farthest
-    from the surface in each cell is tested and lends its sign to every point in
-    its ball; the points no ball covers are tested one by one. This cuts
-    winding-number evaluations 5-7x; it matters on CAD meshes with long,
-    overlapping triangles, where one evaluation near the surface costs ~100 us.
+    from the surface in each cell is tested and lends its sign to the points of
+    its cell inside its ball; the points no ball covers are tested one by one.
+    This gives the same signs as testing every point (tested) at a fraction of
+    the cost, which matters most on CAD meshes with long, overlapping
+    triangles, where one evaluation near the surface costs ~100 us.
     """
     inside = np.zeros(len(points), dtype=bool)
     pending = np.arange(len(points))
@@ -94,25 +94,21 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
 
 
 def _share_within_balls(mesh, points, distance, inside, pending, cells):
-    """Test the farthest-from-surface point per cell; return the points no tested ball covers."""
-    from scipy.spatial import cKDTree
-
-    if len(pending) < 2 * NEAREST_CANDIDATES:
+    """Test the farthest-from-surface point of each cell; return the points its ball does not cover."""
+    if len(pending) == 0:
         return pending
     q, d = points[pending], distance[pending]
     cell = np.clip(((q + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
     key = np.ravel_multi_index(cell.T, (cells,) * 3)
     order = np.lexsort((-d, key))
-    first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
-    tested = first[d[first] > 0]
-    if len(tested) < NEAREST_CANDIDATES:
-        return pending
-    tested_inside = winding_number(mesh, q[tested]) > INSIDE_WINDING_NUMBER
-    gap, nearest = cKDTree(q[tested]).query(q, k=NEAREST_CANDIDATES)
-    covers = gap < d[tested][nearest]
-    covered = covers.any(axis=1)
-    lender = nearest[np.arange(len(q)), covers.argmax(axis=1)]
-    inside[pending[covered]] = tested_inside[lender[covered]]
+    first_of_cell = np.r_[True, key[order][1:] != key[order][:-1]]
+    lender = np.empty_like(order)
+    lender[order] = order[first_of_cell][np.cumsum(first_of_cell) - 1]
+    covered = np.linalg.norm(q - q[lender], axis=1) < d[lender]
+    tested = np.unique(lender[covered])
+    verdict = np.zeros(len(q), dtype=bool)
+    verdict[tested] = winding_number(mesh, q[tested]) > INSIDE_WINDING_NUMBER
+    inside[pending[covered]] = verdict[lender[covered]]
     return pending[~covered]
 
 

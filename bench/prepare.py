@@ -1,0 +1,100 @@
+"""Seconds per mesh to compute 250k signed-distance samples, on one core.
+
+Columns, all measured in this run on the same sample points:
+  sdfrender   exact distance + winding-number signs shared within empty balls (what `prepare` does)
+  igl-direct  exact distance + a fast winding number at every point
+  naive       trimesh.proximity.closest_point + ray-parity inside test (mesh.contains); timed on
+              --naive-points points and scaled linearly to 250k (it is too slow to run in full)
+and `prepare` = the whole per-shape job of `sdfrender prepare` (load, normalize, orient, sample, write).
+
+    python bench/prepare.py [--naive-points 10000] [--meshes PATH ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ["IGL_NUM_THREADS"] = "1"
+os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sdfrender.mesh_loading import TriangleMesh, load_mesh  # noqa: E402
+from sdfrender.mesh_sources import ShapeSource  # noqa: E402
+from sdfrender.normalization import Normalization  # noqa: E402
+from sdfrender.prepare import prepare_shape  # noqa: E402
+from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
+from sdfrender.signed_distance import orient_faces, signed_distance, unsigned_distance, winding_number  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+DEFAULT_MESHES = [REPO / "scenes/meshes/cc0/spot.obj", REPO / "scenes/meshes/cc0/bob.obj"] + [
+    SHARED / name
+    for name in [
+        "single/bunny.off", "single/fandisk.obj", "single/fertility.off",
+        "shapes/airplane/psb_1151.obj", "shapes/airplane/psb_1147.obj", "shapes/airplane/psb_1173.obj",
+        "shapes/chair/psb_786.obj", "shapes/lamp/psb_603.obj", "shapes/table/psb_763.obj",
+    ]
+]
+
+
+def timed(function, *args):
+    start = time.perf_counter()
+    result = function(*args)
+    return result, time.perf_counter() - start
+
+
+def igl_direct(mesh, points):
+    distance = unsigned_distance(mesh, points)
+    return np.where(winding_number(mesh, points) > 0.5, -distance, distance)
+
+
+def naive(mesh, points):
+    import trimesh
+
+    soup = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    _, distance, _ = trimesh.proximity.closest_point(soup, points)
+    return np.where(soup.contains(points), -distance, distance)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--meshes", nargs="*", type=Path, default=[p for p in DEFAULT_MESHES if p.exists()])
+    parser.add_argument("--naive-points", type=int, default=10_000)
+    args = parser.parse_args()
+    config = SamplingConfig()
+    print(f"one core, {config.samples} samples per mesh; seconds per mesh")
+    print(f"{'mesh':<34}{'faces':>7}{'sdfrender':>11}{'igl-direct':>12}{'naive':>10}{'prepare':>9}{'vs naive':>10}")
+    ratios = []
+    with tempfile.TemporaryDirectory() as scratch:
+        for path in args.meshes:
+            loaded = load_mesh(path)
+            normalization = Normalization.fit(loaded.vertices)
+            mesh = orient_faces(TriangleMesh(normalization.apply(loaded.vertices), loaded.faces))
+            points = sample_sdf_points(mesh, config, np.random.default_rng(0))
+            ours, ours_seconds = timed(signed_distance, mesh, points)
+            _, direct_seconds = timed(igl_direct, mesh, points)
+            subset = points[:: len(points) // args.naive_points][: args.naive_points]
+            _, naive_seconds = timed(naive, mesh, subset)
+            naive_seconds *= len(points) / len(subset)
+            source = ShapeSource("bench", path.stem, path)
+            _, job_seconds = timed(prepare_shape, source, Path(scratch), config, 0)
+            ratios.append(naive_seconds / ours_seconds)
+            name = f"{path.parent.name}/{path.name}"
+            print(
+                f"{name:<34}{len(mesh.faces):>7}{ours_seconds:>11.2f}{direct_seconds:>12.2f}"
+                f"{naive_seconds:>10.1f}{job_seconds:>9.2f}{ratios[-1]:>9.1f}x",
+                flush=True,
+            )
+    print(f"median speed-up over the naive baseline: {np.median(ratios):.1f}x")
+
+
+if __name__ == "__main__":
+    main()

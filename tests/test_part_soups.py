@@ -1,0 +1,64 @@
+"""Sign sanity on the non-watertight CAD part soups of ../shared/data/shapes.
+
+No exact inside test exists for these meshes, so the checks are the ones any
+correct signing must pass: nothing outside the bounding sphere is inside, the
+share of negative samples is that of a solid object, and a person can look at
+a cross-section (written to tests/artifacts/slices/ for every checked shape).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sdfrender.mesh_loading import TriangleMesh, load_mesh
+from sdfrender.normalization import Normalization
+from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
+from sdfrender.sdf_slice import colorize_sdf, slice_sdf
+from sdfrender.signed_distance import orient_faces, signed_distance
+
+from .conftest import SHARED_DATA
+
+CLASSES = ["airplane", "chair", "lamp", "table"]
+SLICES = Path(__file__).parent / "artifacts" / "slices"
+
+
+def class_meshes(count: int | None) -> list[str]:
+    if not SHARED_DATA.is_dir():
+        return []
+    return [f"{c}/{p.name}" for c in CLASSES for p in sorted((SHARED_DATA / "shapes" / c).glob("*.obj"))[:count]]
+
+
+def check_signs(name: str) -> None:
+    import imageio.v3 as iio
+
+    mesh = load_mesh(SHARED_DATA / "shapes" / name)
+    mesh = orient_faces(TriangleMesh(Normalization.fit(mesh.vertices).apply(mesh.vertices), mesh.faces))
+    config = SamplingConfig(samples=20_000)
+    points = sample_sdf_points(mesh, config, np.random.default_rng(0))
+    sdf = signed_distance(mesh, points)
+    outside_sphere = np.linalg.norm(points, axis=1) > 1.0
+    assert (sdf[outside_sphere] > 0).all(), f"{name}: samples outside the bounding sphere are negative"
+    near = sdf[: int(config.samples * config.near_fraction)]
+    negative = np.mean(near <= 0)
+    # Perturbing surface points both ways puts about half inside a solid; thin parts and
+    # zero-thickness sheets lower that, but an inverted or mostly-negative field cannot pass.
+    assert 0.01 < negative < 0.6, f"{name}: {negative:.1%} of near-surface samples are negative"
+    uniform = sdf[int(config.samples * config.near_fraction):]
+    assert np.mean(uniform <= 0) < 0.5, f"{name}: most of the unit cube is inside"
+    SLICES.mkdir(parents=True, exist_ok=True)
+    image = np.concatenate([colorize_sdf(slice_sdf(mesh, axis, 0.0, 128)) for axis in "xyz"], axis=1)
+    iio.imwrite(SLICES / f"{name.replace('/', '_')}.png", image)
+
+
+@pytest.mark.parametrize("name", class_meshes(3))
+def test_part_soup_signs_are_sane(shared_data, name):
+    check_signs(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(set(class_meshes(None)) - set(class_meshes(3))))
+def test_part_soup_signs_are_sane_on_every_shape(shared_data, name):
+    check_signs(name)
