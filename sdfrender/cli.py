@@ -40,6 +40,25 @@ def prepare_command(args: argparse.Namespace) -> int:
     return EXIT_FAILURES if summary.failed else EXIT_OK
 
 
+def train_command(args: argparse.Namespace) -> int:
+    from model.samples import SampleError, ShapeSamples
+    from model.spec import resolve_spec
+    from model.training import TrainOptions, train
+
+    from .dataset_layout import DatasetLayout
+
+    layout = DatasetLayout(args.data)
+    shape_ids = layout.split_shapes(args.split)
+    missing = [shape_id for shape_id in shape_ids if not layout.samples(shape_id).is_file()]
+    if missing:
+        raise SampleError(f"{layout.samples(missing[0])}: missing ({len(missing)} shapes of split {args.split!r} have no samples); run prepare")
+    samples = ShapeSamples.load(shape_ids, [layout.samples(shape_id) for shape_id in shape_ids])
+    options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet)
+    summary = train(resolve_spec(args.spec), samples, args.out, options)
+    print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
+    return EXIT_OK
+
+
 def slice_command(args: argparse.Namespace) -> int:
     from .sdf_slice import write_slice
 
@@ -71,6 +90,22 @@ def build_parser() -> argparse.ArgumentParser:
     prepare.add_argument("--quiet", action="store_true", help="no progress bar")
     prepare.set_defaults(run=prepare_command)
 
+    trainer = commands.add_parser(
+        "train",
+        help="train a DeepSDF / AttentionSDF auto-decoder on a prepared dataset",
+        description="Train an auto-decoder with DeepSDF's recipe. Under torchrun "
+        "(torchrun --nproc_per_node N -m sdfrender train ...) the work is split across processes.",
+    )
+    trainer.add_argument("--spec", required=True, help="spec file, or a shipped spec name (e.g. deepsdf-cpu; see README)")
+    trainer.add_argument("--data", type=Path, required=True, help="dataset folder made by prepare")
+    trainer.add_argument("--out", type=Path, required=True, help="experiment folder to write")
+    trainer.add_argument("--split", default="train", help="split of the dataset to train on (default: train)")
+    trainer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
+    trainer.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="bf16 autocast (default: fp32)")
+    trainer.add_argument("--resume", action="store_true", help="continue the experiment from its last checkpoint")
+    trainer.add_argument("--quiet", action="store_true", help="no progress bar")
+    trainer.set_defaults(run=train_command)
+
     slicer = commands.add_parser(
         "slice", help="write a PNG cross-section of a mesh's signed distance (to check signs by eye)"
     )
@@ -84,6 +119,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from model.checkpoint import CheckpointError
+    from model.samples import SampleError
+    from model.spec import SpecError
+    from model.training import TrainingError
+
     from .doctor import EnvironmentProblem
     from .mesh_loading import MeshError
     from .prepare import PrepareError
@@ -92,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (EnvironmentProblem, MeshError, PrepareError, SplitError) as error:
+    except (CheckpointError, EnvironmentProblem, MeshError, PrepareError, SampleError, SpecError, SplitError, TrainingError) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -1,0 +1,47 @@
+"""The one narrow interface to a trained shape: "SDF of these points", plus its weights.
+
+Reconstruction, meshing and the renderer use a :class:`ShapeField` and never
+reach into a network's modules.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .network import AutoDecoder
+
+
+class ShapeField:
+    """Signed distance of one shape of an :class:`AutoDecoder`, in the unit-sphere frame."""
+
+    def __init__(self, model: AutoDecoder, shape_index: int):
+        self.model = model.eval()
+        self.shape_index = shape_index
+        self.spec = model.network.spec
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        """points (N, 3) -> sdf (N,); differentiable with respect to the points."""
+        index = torch.tensor([self.shape_index], device=points.device)
+        return self.model(points[None], index)[0]
+
+    def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
+        """SDF of many points without gradients, in chunks (results do not depend on the chunking)."""
+        device = next(self.model.parameters()).device
+        with torch.no_grad():
+            parts = [self(torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=device))
+                     for start in range(0, len(points), chunk)]
+        return torch.cat(parts).cpu().numpy() if parts else np.zeros(0, np.float32)
+
+    def export(self) -> dict[str, np.ndarray]:
+        """Every tensor the forward pass needs, weight norm folded in, and this shape's code."""
+        network, codes = self.model.network, self.model.codes
+        tensors = {name: value for name, value in network.state_dict().items() if ".parametrizations." not in name}
+        for name, module in network.named_modules():
+            if hasattr(module, "parametrizations"):
+                tensors[f"{name}.weight"] = module.weight
+        tensors["code.latent"] = codes.latent.weight[self.shape_index]
+        if codes.local:
+            for name in ("w1", "b1", "w2", "b2"):
+                tensors[f"code.{name}"] = getattr(codes, name)[self.shape_index]
+        return {name: value.detach().cpu().numpy() for name, value in tensors.items()}

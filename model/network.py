@@ -1,0 +1,66 @@
+"""The AttentionSDF family as one module: encoding -> (attention) -> DeepSDF decoder.
+
+``SDFNetwork`` maps codes at points and the points to SDF values; with
+``AutoDecoder`` (network + per-shape codes) the same forward pass serves
+training, test-time fitting, meshing and rendering.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .attention import AttentionConditioner
+from .decoder import DeepSDFDecoder
+from .encoding import PositionalEncoding
+from .local_codes import ShapeCodes
+from .spec import NetworkSpec, TrainingSpec
+
+
+class SDFNetwork(nn.Module):
+    def __init__(self, spec: NetworkSpec):
+        super().__init__()
+        self.spec = spec
+        self.encoding = PositionalEncoding(spec.positional_frequencies)
+        features = self.encoding.output_size
+        if spec.attention == "none":
+            self.conditioner = None
+            decoder_input = spec.latent_size + features
+        else:
+            self.conditioner = AttentionConditioner(
+                spec.attention, spec.latent_size, features, spec.attention_tokens, spec.attention_width, spec.attention_heads
+            )
+            decoder_input = self.conditioner.output_size + features
+        self.decoder = DeepSDFDecoder(decoder_input, spec.hidden, spec.latent_in, spec.dropout, spec.weight_norm)
+
+    def forward(self, codes: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """codes (..., L) and encoded points (..., F) -> sdf (...)."""
+        conditioned = codes if self.conditioner is None else self.conditioner(codes, features)
+        return self.decoder(torch.cat([conditioned, features], dim=-1))
+
+
+class AutoDecoder(nn.Module):
+    """A network and the codes of the shapes it decodes (training set, or shapes being fitted)."""
+
+    def __init__(self, network: SDFNetwork, codes: ShapeCodes):
+        super().__init__()
+        self.network = network
+        self.codes = codes
+
+    @classmethod
+    def build(cls, network_spec: NetworkSpec, training_spec: TrainingSpec, shape_count: int) -> "AutoDecoder":
+        network = SDFNetwork(network_spec)
+        return cls(network, new_codes(network, training_spec, shape_count))
+
+    def forward(self, points: torch.Tensor, shape_index: torch.Tensor) -> torch.Tensor:
+        """points (B, P, 3) of shapes shape_index (B,) -> sdf (B, P)."""
+        features = self.network.encoding(points)
+        return self.network(self.codes(shape_index, features), features)
+
+
+def new_codes(network: SDFNetwork, training: TrainingSpec, count: int) -> ShapeCodes:
+    spec = network.spec
+    return ShapeCodes(
+        count, spec.latent_size, training.code_init_std, training.code_max_norm,
+        local_features=network.encoding.output_size if spec.local_codes else 0, local_hidden=spec.local_hidden,
+    )
