@@ -40,7 +40,7 @@ class ShapeField:
         for name, module in network.named_modules():
             if hasattr(module, "parametrizations"):
                 tensors[f"{name}.weight"] = module.weight
-        tensors["code.latent"] = codes.latent.weight[self.shape_index]
+        tensors["code.latent"] = codes.latent(torch.tensor([self.shape_index]))[0]  # max-norm applied
         if codes.local:
             for name in ("w1", "b1", "w2", "b2"):
                 tensors[f"code.{name}"] = getattr(codes, name)[self.shape_index]

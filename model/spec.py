@@ -84,7 +84,8 @@ class ExperimentSpec:
     training: TrainingSpec = field(default_factory=TrainingSpec)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain JSON types (lists, not tuples), as saved in spec.json and checkpoints."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 def spec_from_dict(document: dict, source: str = "spec") -> ExperimentSpec:

@@ -1,0 +1,143 @@
+"""The AttentionSDF family: sizes, gradients, batch independence, per-shape MLPs, the field interface."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from model.encoding import PositionalEncoding
+from model.field import ShapeField
+from model.network import AutoDecoder
+from model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
+
+SMALL = NetworkSpec(latent_size=32, hidden=(64,) * 4, latent_in=(2,), dropout=0.0, attention_tokens=4,
+                    attention_width=32, attention_heads=2, local_hidden=16)
+VARIANTS = {
+    "deepsdf": {},
+    "self": {"attention": "self"},
+    "cross_coords": {"attention": "cross_coords"},
+    "cross_latent": {"attention": "cross_latent"},
+    "single_token": {"attention": "single_token"},
+    "pe": {"positional_frequencies": 3},
+    "self_pe": {"attention": "self", "positional_frequencies": 3},
+    "local": {"local_codes": True, "positional_frequencies": 3},
+    "local_self_pe": {"attention": "self", "positional_frequencies": 3, "local_codes": True},
+}
+
+
+def build(variant: str, shapes: int = 3, **changes) -> AutoDecoder:
+    torch.manual_seed(0)
+    spec = dataclasses.replace(SMALL, **VARIANTS[variant], **changes)
+    model = AutoDecoder.build(spec, TrainingSpec(), shapes)
+    if spec.local_codes:  # give the zero-initialised output layer something to do
+        with torch.no_grad():
+            model.codes.w2.normal_(0, 0.1)
+    return model
+
+
+def points(count: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(count, 3, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+
+
+def test_paper_size_deepsdf_has_the_published_parameter_count():
+    network = AutoDecoder.build(NetworkSpec(), TrainingSpec(), 1).network
+    assert sum(p.numel() for p in network.parameters()) == 1_843_195
+
+
+def test_every_shipped_spec_builds():
+    names = shipped_spec_names()
+    assert {"deepsdf", "deepsdf-cpu", "attention-self", "attention-cross-coords", "attention-cross-latent",
+            "attention-single-token", "attention-self-pe", "local-attention-self-pe-cpu"} <= set(names)
+    for name in names:
+        spec = resolve_spec(name)
+        AutoDecoder.build(spec.network, spec.training, 2)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variant_trains_forward_and_backward(variant):
+    model = build(variant).train()
+    sdf = model(points(40).reshape(2, 20, 3), torch.tensor([0, 2]))
+    assert sdf.shape == (2, 20) and torch.isfinite(sdf).all()
+    sdf.abs().mean().backward()
+    network_grads = [p.grad for p in model.network.parameters() if p.grad is not None]
+    assert network_grads and all(torch.isfinite(g).all() for g in network_grads)
+    assert model.codes.latent.weight.grad[[0, 2]].abs().sum() > 0
+    assert model.codes.latent.weight.grad[1].abs().sum() == 0
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_a_points_sdf_does_not_depend_on_its_batch(variant):
+    field = ShapeField(build(variant), 1)
+    batch = points(500)
+    together = field.evaluate(batch.numpy())
+    alone = np.concatenate([field.evaluate(batch[i:i + 1].numpy()) for i in range(0, 500, 50)])
+    in_chunks = field.evaluate(batch.numpy(), chunk=7)
+    assert np.allclose(together[::50], alone, atol=1e-6) and np.allclose(together, in_chunks, atol=1e-6)
+
+
+def test_local_codes_use_each_scenes_own_mlp():
+    model = build("local_self_pe").eval()
+    p = points(30).reshape(1, 30, 3)
+    with torch.no_grad():
+        both = model(torch.cat([p, p]), torch.tensor([0, 1]))
+        alone = [model(p, torch.tensor([s]))[0] for s in (0, 1)]
+        assert torch.allclose(both[0], alone[0], atol=1e-6) and torch.allclose(both[1], alone[1], atol=1e-6)
+        assert not torch.allclose(both[0], both[1])  # the same code space, different MLPs
+        model.codes.w2[1].add_(0.5)
+        changed = model(torch.cat([p, p]), torch.tensor([0, 1]))
+    assert torch.equal(changed[0], both[0]) and not torch.allclose(changed[1], both[1])
+
+
+def test_single_token_attention_is_degenerate():
+    """Softmax over one key is 1: queries and keys have no effect (the paper code's form)."""
+    model = build("single_token").eval()
+    p = points(50).reshape(1, 50, 3)
+    with torch.no_grad():
+        before = model(p, torch.tensor([0]))
+        width = model.network.conditioner.attention.embed_dim
+        model.network.conditioner.attention.in_proj_weight[: 2 * width].normal_()  # query and key projections
+        after = model(p, torch.tensor([0]))
+    assert torch.allclose(before, after, atol=1e-6)
+
+
+def test_multi_token_attention_is_not_degenerate():
+    model = build("self").eval()
+    p = points(50).reshape(1, 50, 3)
+    with torch.no_grad():
+        before = model(p, torch.tensor([0]))
+        width = model.network.conditioner.attention.embed_dim
+        model.network.conditioner.attention.in_proj_weight[:width].normal_()
+        after = model(p, torch.tensor([0]))
+    assert not torch.allclose(before, after, atol=1e-4)
+
+
+def test_positional_encoding_is_nerfs_gamma_with_fixed_bounds():
+    encoding = PositionalEncoding(3)
+    p = torch.tensor([[0.25, -0.5, 0.9]])
+    expected = [0.25, -0.5, 0.9]
+    expected += [np.sin(2 ** k * np.pi * c) for c in (0.25, -0.5, 0.9) for k in range(3)]
+    expected += [np.cos(2 ** k * np.pi * c) for c in (0.25, -0.5, 0.9) for k in range(3)]
+    assert encoding.output_size == 21
+    assert np.allclose(encoding(p)[0].numpy(), expected, atol=1e-6)
+    assert torch.equal(encoding(torch.cat([p, points(9) * 10]))[:1], encoding(p))
+
+
+def test_exported_weights_reproduce_the_decoder():
+    model = build("pe", hidden=(64,) * 4, latent_in=(2,))
+    field = ShapeField(model, 2)
+    tensors = field.export()
+    p = points(20).numpy()
+    x = np.concatenate([np.broadcast_to(tensors["code.latent"], (20, 32)), p], axis=1)
+    angles = (p[:, :, None] * (2.0 ** np.arange(3)) * np.pi).reshape(20, -1)
+    features = np.concatenate([p, np.sin(angles), np.cos(angles)], axis=1)
+    inputs = np.concatenate([x[:, :32], features], axis=1)
+    h = inputs
+    for layer in range(5):
+        if layer == 2:
+            h = np.concatenate([h, inputs], axis=1)
+        h = h @ tensors[f"decoder.layers.{layer}.weight"].T + tensors[f"decoder.layers.{layer}.bias"]
+        h = np.maximum(h, 0) if layer < 4 else np.tanh(h)
+    assert np.allclose(h[:, 0], field.evaluate(p), atol=1e-5)

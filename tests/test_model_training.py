@@ -1,0 +1,165 @@
+"""Training: loss goes down, resume ends where an uninterrupted run ends, DDP matches one process,
+and bad specs, data and checkpoints are refused with messages that name the problem."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
+from model.samples import SampleError, ShapeSamples
+from model.spec import SpecError, load_spec, spec_from_dict
+from model.training import TrainingError, TrainOptions, train
+from sdfrender.cli import main
+from sdfrender.dataset_layout import DatasetLayout
+
+TINY_NETWORK = {"latent_size": 16, "hidden": [64, 64, 64, 64], "latent_in": [2], "dropout": 0.0}
+TINY_TRAINING = {"epochs": 6, "scenes_per_batch": 2, "samples_per_scene": 1024, "lr_step_epochs": 100,
+                 "checkpoint_every": 2, "network_lr": 1e-3, "codes_lr": 1e-3}
+
+
+@pytest.fixture(scope="module")
+def four_shapes(shipped_meshes, tmp_path_factory):
+    """A dataset of Spot, Bob, a capsule and a box, 20k samples each."""
+    root = tmp_path_factory.mktemp("four")
+    meshes = root / "in" / "demo"
+    meshes.mkdir(parents=True)
+    for name in ("spot", "bob"):
+        shutil.copy(shipped_meshes / "cc0" / f"{name}.obj", meshes / f"{name}.obj")
+    trimesh.creation.capsule(height=1.0, radius=0.4).export(meshes / "capsule.obj")
+    trimesh.creation.box(extents=(1.0, 0.6, 0.3)).export(meshes / "box.obj")
+    args = ["prepare", str(meshes), "--out", str(root / "data"), "--samples", "20000", "--surface-samples", "1000",
+            "--test-fraction", "0", "--quiet"]
+    assert main(args) == 0
+    layout = DatasetLayout(root / "data")
+    ids = layout.split_shapes("train")
+    return ShapeSamples.load(ids, [layout.samples(i) for i in ids]), layout
+
+
+def spec(network=None, training=None):
+    return spec_from_dict({"network": {**TINY_NETWORK, **(network or {})}, "training": {**TINY_TRAINING, **(training or {})}})
+
+
+def quiet(**options) -> TrainOptions:
+    return TrainOptions(device="cpu", progress=False, **options)
+
+
+def test_short_run_lowers_the_loss_clearly(four_shapes, tmp_path):
+    samples, _ = four_shapes
+    summary = train(spec(training={"epochs": 40}), samples, tmp_path, quiet())
+    losses = [json.loads(line)["loss"] for line in log_path(tmp_path).read_text().splitlines()]
+    assert len(losses) == 40 and summary["epoch"] == 40
+    assert np.mean(losses[:3]) / np.mean(losses[-3:]) > 2.0, losses
+    model, shape_ids, _ = load_trained(tmp_path)
+    assert shape_ids == samples.shape_ids and not model.training
+
+
+def test_resumed_run_ends_where_an_uninterrupted_run_ends(four_shapes, tmp_path):
+    samples, _ = four_shapes
+    experiment = spec(network={"dropout": 0.2})  # dropout masks must be reproduced too
+    train(experiment, samples, tmp_path / "straight", quiet())
+    train(experiment, samples, tmp_path / "resumed", quiet(stop_after_epoch=3))
+    assert read_checkpoint(tmp_path / "resumed")["epoch"] == 3
+    train(experiment, samples, tmp_path / "resumed", quiet(resume=True))
+    straight, resumed = read_checkpoint(tmp_path / "straight"), read_checkpoint(tmp_path / "resumed")
+    assert resumed["epoch"] == straight["epoch"] == 6
+    for name, tensor in straight["model"].items():
+        assert torch.equal(tensor, resumed["model"][name]), name
+    epochs = [json.loads(line)["epoch"] for line in log_path(tmp_path / "resumed").read_text().splitlines()]
+    assert epochs == list(range(1, 7))
+
+
+def test_two_processes_match_one(four_shapes, tmp_path):
+    _, layout = four_shapes
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 3}}))
+    common = ["-m", "sdfrender", "train", "--spec", str(spec_file), "--data", str(layout.root), "--device", "cpu", "--quiet"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, *common, "--out", str(tmp_path / "one")], check=True, env=env)
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                    *common, "--out", str(tmp_path / "two")], check=True, env=env, capture_output=True)
+    one, two = read_checkpoint(tmp_path / "one"), read_checkpoint(tmp_path / "two")
+    assert two["epoch"] == 3
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-3)
+    # Same batches and gradients up to summation order; Adam turns rounding in near-zero gradients
+    # into steps of up to lr (1e-3), so weights agree to a couple of learning-rate steps.
+    for name, tensor in one["model"].items():
+        assert (tensor - two["model"][name]).abs().max() < 2e-3, name
+
+
+def test_bf16_autocast_trains(four_shapes, tmp_path):
+    samples, _ = four_shapes
+    summary = train(spec(training={"epochs": 10}), samples, tmp_path, quiet(precision="bf16"))
+    first = json.loads(log_path(tmp_path).read_text().splitlines()[0])["loss"]
+    assert np.isfinite(summary["loss"]) and summary["loss"] < first
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(four_shapes, tmp_path):
+    samples, _ = four_shapes
+    experiment = spec()
+    train(experiment, samples, tmp_path, quiet(stop_after_epoch=2))
+    poisoned = ShapeSamples(samples.shape_ids, [p.clone() for p in samples.positive], samples.negative)
+    for positive in poisoned.positive:
+        positive[:, 3] = float("nan")
+    with pytest.raises(TrainingError, match="loss is nan at epoch 3"):
+        train(experiment, poisoned, tmp_path, quiet(resume=True))
+    assert read_checkpoint(tmp_path)["epoch"] == 2
+
+
+def test_checkpoint_of_another_architecture_is_refused(four_shapes, tmp_path):
+    samples, _ = four_shapes
+    train(spec(), samples, tmp_path, quiet(stop_after_epoch=1))
+    with pytest.raises(CheckpointError, match="another architecture.*network.attention"):
+        train(spec(network={"attention": "self", "attention_tokens": 4, "attention_width": 32}), samples, tmp_path, quiet(resume=True))
+    with pytest.raises(CheckpointError, match="pass --resume"):
+        train(spec(), samples, tmp_path, quiet())
+
+
+def test_resume_without_checkpoint_is_an_error(four_shapes, tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train(spec(), four_shapes[0], tmp_path, quiet(resume=True))
+
+
+def test_bad_specs_name_the_key_and_the_allowed_values(tmp_path):
+    with pytest.raises(SpecError, match="unknown key 'hiden'; allowed: latent_size, hidden"):
+        spec_from_dict({"network": {"hiden": [512]}})
+    with pytest.raises(SpecError, match="network.attention: must be one of none, self, cross_coords, cross_latent, single_token"):
+        spec_from_dict({"network": {"attention": "cross"}})
+    with pytest.raises(SpecError, match="training.samples_per_scene: expected an integer"):
+        spec_from_dict({"training": {"samples_per_scene": "many"}})
+    with pytest.raises(SpecError, match="unknown section 'optimizer'"):
+        spec_from_dict({"optimizer": {}})
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    with pytest.raises(SpecError, match="not valid JSON"):
+        load_spec(broken)
+
+
+def test_dataset_without_samples_is_refused(four_shapes, tmp_path, capsys):
+    _, layout = four_shapes
+    with pytest.raises(SampleError, match="no training shapes"):
+        ShapeSamples.load([], [])
+    data = tmp_path / "data"
+    shutil.copytree(layout.root / "splits", data / "splits")
+    code = main(["train", "--spec", "deepsdf-cpu", "--data", str(data), "--out", str(tmp_path / "exp"), "--quiet"])
+    assert code == 2 and "have no samples); run prepare" in capsys.readouterr().err
+    code = main(["train", "--spec", "deepsdf-cpu", "--data", str(data), "--split", "val", "--out", str(tmp_path / "exp")])
+    assert code == 2 and "no split 'val'; available: test, train" in capsys.readouterr().err
+
+
+def test_cli_trains_and_saves_the_spec(four_shapes, tmp_path):
+    _, layout = four_shapes
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 2}}))
+    out = tmp_path / "exp"
+    assert main(["train", "--spec", str(spec_file), "--data", str(layout.root), "--out", str(out), "--device", "cpu", "--quiet"]) == 0
+    assert json.loads((out / "spec.json").read_text())["network"]["hidden"] == [64, 64, 64, 64]
+    assert checkpoint_path(out).is_file() and (out / "logs" / "tensorboard").is_dir()
