@@ -32,6 +32,7 @@ test-slow: setup
 
 bench: setup
 	$(BIN)/python bench/prepare.py
+	$(BIN)/python bench/train.py
 
 clean:
 	rm -rf $(VENV) out

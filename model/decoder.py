@@ -13,6 +13,8 @@ import torch
 from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
+from .dropout import FastDropout
+
 
 class DeepSDFDecoder(nn.Module):
     def __init__(self, input_size: int, hidden: tuple[int, ...], latent_in: tuple[int, ...], dropout: float, use_weight_norm: bool):
@@ -25,7 +27,7 @@ class DeepSDFDecoder(nn.Module):
             layer = nn.Linear(widths[index], out_size)
             hidden_layer = index < len(widths) - 2
             self.layers.append(weight_norm(layer) if use_weight_norm and hidden_layer else layer)
-        self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.dropout = FastDropout(dropout)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = features

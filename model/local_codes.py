@@ -31,6 +31,15 @@ class ShapeCodes(nn.Module):
             self.w2 = nn.Parameter(torch.zeros(count, local_hidden, latent_size))
             self.b2 = nn.Parameter(torch.zeros(count, 1, latent_size))
 
+    @torch.no_grad()
+    def apply_max_norm(self) -> None:
+        """Scale every code longer than max_norm back to it, as the embedding does on lookup.
+
+        Training calls this before each batch so that every process of a
+        distributed run (each looking up other rows) holds the same codes."""
+        norms = self.latent.weight.norm(dim=1, keepdim=True)
+        self.latent.weight.mul_((self.latent.max_norm / (norms + 1e-7)).clamp(max=1.0))
+
     def forward(self, shape_index: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """Codes at the points: shape_index (B,), features (B, P, F) -> (B, P, L)."""
         z = self.latent(shape_index)[:, None, :].expand(-1, features.shape[1], -1)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +43,7 @@ class TrainOptions:
     resume: bool = False
     progress: bool = True
     stop_after_epoch: int | None = None  # end early (tests and benchmarks); the checkpoint is written
+    chunk_samples: int = 8192  # samples per forward/backward pass; gradients accumulate over a batch
 
 
 @dataclass
@@ -111,7 +113,7 @@ def _train(spec, samples, experiment, options, process) -> dict:
     last_save = time.monotonic()
     bar = _progress(start_epoch, last_epoch, options.progress and process.writes)
     for epoch in range(start_epoch, last_epoch):
-        summary = _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, options.precision, process)
+        summary = _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, options, process)
         logger.write(summary)
         bar.update()
         bar.set_postfix(loss=f"{summary['loss']:.5f}", samples_per_s=f"{summary['samples_per_s']:.0f}")
@@ -125,8 +127,8 @@ def _train(spec, samples, experiment, options, process) -> dict:
     return summary
 
 
-def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, precision, process) -> dict:
-    training = spec.training
+def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, options, process) -> dict:
+    training, precision, chunk_samples = spec.training, options.precision, options.chunk_samples
     for group, base in zip(optimizer.param_groups, (training.network_lr, training.codes_lr)):
         group["lr"] = base * training.lr_step_factor ** (epoch // training.lr_step_epochs)
     ramp = min(1.0, epoch / training.code_regularization_ramp_epochs) if training.code_regularization_ramp_epochs else 1.0
@@ -142,13 +144,12 @@ def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, precis
             continue  # too few scenes to give every process one
         batch = samples.batch(mine, training.samples_per_scene, epoch, training.seed).to(device)
         index = torch.tensor(mine, device=device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            predicted = wrapped(batch[..., :3], index)
-        sdf_loss = clamped_l1(predicted.float(), batch[..., 3], training.clamp_distance)
-        code_loss = training.code_regularization * ramp * model.codes.regularization(index).mean()
-        loss = sdf_loss + code_loss
         share = len(mine) * process.world / len(scenes)  # makes the mean over processes the mean over scenes
-        reported = torch.stack([loss.detach(), sdf_loss.detach()]) * share
+        optimizer.zero_grad(set_to_none=True)
+        model.codes.apply_max_norm()
+        code_loss = training.code_regularization * ramp * model.codes.regularization(index).mean()
+        sdf_loss = _accumulate_gradients(wrapped, batch, index, code_loss * share, share, training, precision, chunk_samples)
+        reported = torch.stack([sdf_loss + code_loss.detach() * share, sdf_loss])
         if process.world > 1:
             dist.all_reduce(reported)
             reported /= process.world
@@ -157,8 +158,6 @@ def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, precis
                 f"loss is {reported[0].item()} at epoch {epoch + 1}; stopped. The last good checkpoint, if any, "
                 "is kept: lower the learning rates or check the samples for NaN"
             )
-        optimizer.zero_grad(set_to_none=True)
-        (loss * share).backward()
         optimizer.step()
         total_loss += reported[0].item()
         total_sdf += reported[1].item()
@@ -169,6 +168,26 @@ def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, precis
         "seconds": seconds, "samples_per_s": len(order) * training.samples_per_scene / seconds,
         "lr_network": optimizer.param_groups[0]["lr"], "lr_codes": optimizer.param_groups[1]["lr"],
     }
+
+
+def _accumulate_gradients(wrapped, batch, index, extra_loss, share, training, precision, chunk_samples) -> torch.Tensor:
+    """Backpropagate the batch's mean clamped-L1 loss (times ``share``) plus ``extra_loss`` in
+    chunks of at most ``chunk_samples`` samples (DeepSDF's BatchSplit); return the detached loss."""
+    scenes, per_scene = batch.shape[:2]
+    rows, columns = max(1, chunk_samples // per_scene), min(per_scene, chunk_samples)
+    pieces = [(row, column) for row in range(0, scenes, rows) for column in range(0, per_scene, columns)]
+    total = torch.zeros((), device=batch.device)
+    for number, (row, column) in enumerate(pieces):
+        part = batch[row:row + rows, column:column + columns]
+        last = number == len(pieces) - 1
+        syncing = nullcontext() if last or not hasattr(wrapped, "no_sync") else wrapped.no_sync()
+        with syncing:
+            with torch.autocast(batch.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                predicted = wrapped(part[..., :3], index[row:row + rows])
+            loss = clamped_l1(predicted.float(), part[..., 3], training.clamp_distance) * (share * part[..., 0].numel() / (scenes * per_scene))
+            (loss + extra_loss if last else loss).backward()
+        total += loss.detach()
+    return total
 
 
 def _restore(experiment, spec, samples, model, optimizer, resume) -> int:

@@ -53,7 +53,8 @@ def train_command(args: argparse.Namespace) -> int:
     if missing:
         raise SampleError(f"{layout.samples(missing[0])}: missing ({len(missing)} shapes of split {args.split!r} have no samples); run prepare")
     samples = ShapeSamples.load(shape_ids, [layout.samples(shape_id) for shape_id in shape_ids])
-    options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet)
+    options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet,
+                           chunk_samples=args.chunk_samples)
     summary = train(resolve_spec(args.spec), samples, args.out, options)
     print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
     return EXIT_OK
@@ -103,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
     trainer.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="bf16 autocast (default: fp32)")
     trainer.add_argument("--resume", action="store_true", help="continue the experiment from its last checkpoint")
+    trainer.add_argument("--chunk-samples", type=int, default=8192,
+                         help="samples per forward/backward pass; larger batches accumulate gradients (default: 8192)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
     trainer.set_defaults(run=train_command)
 

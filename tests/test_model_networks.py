@@ -91,27 +91,17 @@ def test_local_codes_use_each_scenes_own_mlp():
     assert torch.equal(changed[0], both[0]) and not torch.allclose(changed[1], both[1])
 
 
-def test_single_token_attention_is_degenerate():
-    """Softmax over one key is 1: queries and keys have no effect (the paper code's form)."""
-    model = build("single_token").eval()
+@pytest.mark.parametrize("variant, degenerate", [("single_token", True), ("self", False), ("cross_latent", False)])
+def test_only_the_single_token_form_ignores_queries_and_keys(variant, degenerate):
+    """Softmax over one key is 1, so the paper code's form cannot use its queries and keys."""
+    model = build(variant).eval()
     p = points(50).reshape(1, 50, 3)
     with torch.no_grad():
         before = model(p, torch.tensor([0]))
         width = model.network.conditioner.attention.embed_dim
         model.network.conditioner.attention.in_proj_weight[: 2 * width].normal_()  # query and key projections
         after = model(p, torch.tensor([0]))
-    assert torch.allclose(before, after, atol=1e-6)
-
-
-def test_multi_token_attention_is_not_degenerate():
-    model = build("self").eval()
-    p = points(50).reshape(1, 50, 3)
-    with torch.no_grad():
-        before = model(p, torch.tensor([0]))
-        width = model.network.conditioner.attention.embed_dim
-        model.network.conditioner.attention.in_proj_weight[:width].normal_()
-        after = model(p, torch.tensor([0]))
-    assert not torch.allclose(before, after, atol=1e-4)
+    assert torch.allclose(before, after, atol=1e-6) == degenerate
 
 
 def test_positional_encoding_is_nerfs_gamma_with_fixed_bounds():

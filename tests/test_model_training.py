@@ -163,3 +163,15 @@ def test_cli_trains_and_saves_the_spec(four_shapes, tmp_path):
     assert main(["train", "--spec", str(spec_file), "--data", str(layout.root), "--out", str(out), "--device", "cpu", "--quiet"]) == 0
     assert json.loads((out / "spec.json").read_text())["network"]["hidden"] == [64, 64, 64, 64]
     assert checkpoint_path(out).is_file() and (out / "logs" / "tensorboard").is_dir()
+
+
+def test_chunked_batches_train_the_same_model(four_shapes, tmp_path):
+    """Gradient accumulation over chunks (DeepSDF's BatchSplit) equals one pass per batch, up to rounding."""
+    samples, _ = four_shapes
+    experiment = spec(training={"epochs": 2})
+    train(experiment, samples, tmp_path / "whole", quiet(chunk_samples=1 << 20))
+    train(experiment, samples, tmp_path / "chunked", quiet(chunk_samples=300))
+    whole, chunked = read_checkpoint(tmp_path / "whole"), read_checkpoint(tmp_path / "chunked")
+    assert chunked["loss"] == pytest.approx(whole["loss"], rel=1e-4)
+    for name, tensor in whole["model"].items():
+        assert (tensor - chunked["model"][name]).abs().max() < 2e-3, name
