@@ -1,0 +1,101 @@
+"""Marching cubes over [-1, 1]^3, evaluating the SDF only near the surface.
+
+The grid has ``resolution + 1`` samples per axis at exactly
+x_i = -1 + 2 i / resolution, and marching-cubes vertices are mapped back
+with the same spacing and origin (DeepSDF's own script shifts them by up to
+a voxel). Coarse to fine: the SDF is first evaluated at the corners of blocks
+of ``block`` x ``block`` x ``block`` cells; a block is refined (all its grid
+points evaluated) only where every corner is within the block diagonal (times
+``safety``) of the surface. A true SDF is 1-Lipschitz, so in every other
+block the farthest corner's ball covers the block, which gets that corner's
+sign: the mesh is
+the one a dense evaluation would give (tested), at a fraction of the cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+SDFFunction = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class MeshingResult:
+    """Vertices (V, 3) and faces (F, 3) in the unit-sphere frame, or a failure."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    evaluations: int
+    dense_evaluations: int
+    status: str = "ok"  # ok | no_surface
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def grid_coordinates(resolution: int) -> np.ndarray:
+    return np.linspace(-1.0, 1.0, resolution + 1)
+
+
+def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 4, safety: float = 1.5,
+                 coarse_to_fine: bool = True) -> MeshingResult:
+    """Mesh the zero level set of ``sdf`` (points (M, 3) float32 -> values (M,))."""
+    if coarse_to_fine and resolution % block:
+        raise ValueError(f"resolution {resolution} must be a multiple of the block size {block}")
+    axis = grid_coordinates(resolution)
+    samples = resolution + 1
+    if coarse_to_fine:
+        volume, evaluations = _coarse_to_fine_volume(sdf, axis, block, safety)
+    else:
+        volume, evaluations = _evaluate(sdf, _points(axis, axis, axis)).reshape((samples,) * 3), samples**3
+    return _marching_cubes(volume, axis, evaluations, samples**3)
+
+
+def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safety: float):
+    samples = len(axis)
+    coarse_axis = axis[::block]
+    coarse = _evaluate(sdf, _points(coarse_axis, coarse_axis, coarse_axis)).reshape((len(coarse_axis),) * 3)
+    diagonal = np.sqrt(3.0) * (coarse_axis[1] - coarse_axis[0])
+    # A block holding a surface point has every corner within one diagonal of it. So a block
+    # with a corner farther than that is empty and has that corner's sign everywhere.
+    corners = np.stack([coarse[dx:len(coarse) - 1 + dx, dy:len(coarse) - 1 + dy, dz:len(coarse) - 1 + dz]
+                        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    farthest = np.take_along_axis(corners, np.abs(corners).argmax(axis=0)[None], axis=0)[0]
+    refine = np.abs(farthest) <= safety * diagonal
+    sign = np.where(farthest < 0, -1.0, 1.0)
+    volume = np.repeat(np.repeat(np.repeat(sign, block, 0), block, 1), block, 2)
+    volume = np.pad(volume, ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)
+    evaluate = np.zeros((samples,) * 3, dtype=bool)
+    for bx, by, bz in np.argwhere(refine):
+        evaluate[bx * block:(bx + 1) * block + 1, by * block:(by + 1) * block + 1, bz * block:(bz + 1) * block + 1] = True
+    index = np.argwhere(evaluate)
+    volume[evaluate] = _evaluate(sdf, axis[index].astype(np.float32))
+    return volume, coarse.size + len(index)
+
+
+def _marching_cubes(volume: np.ndarray, axis: np.ndarray, evaluations: int, dense: int) -> MeshingResult:
+    from skimage.measure import marching_cubes
+
+    empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
+    if not np.isfinite(volume).all():
+        return MeshingResult(*empty, evaluations, dense, "no_surface", "the SDF returned NaN or infinite values")
+    if volume.min() > 0 or volume.max() < 0:
+        where = "outside" if volume.min() > 0 else "inside"
+        return MeshingResult(*empty, evaluations, dense, "no_surface", f"no surface found: every grid point is {where}")
+    spacing = axis[1] - axis[0]
+    vertices, faces, _, _ = marching_cubes(volume, level=0.0, spacing=(spacing,) * 3, gradient_direction="descent")
+    return MeshingResult((vertices + axis[0]).astype(np.float32), faces.astype(np.int64), evaluations, dense)
+
+
+def _points(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    grid = np.stack(np.meshgrid(x, y, z, indexing="ij"), axis=-1)
+    return grid.reshape(-1, 3).astype(np.float32)
+
+
+def _evaluate(sdf: SDFFunction, points: np.ndarray) -> np.ndarray:
+    return np.asarray(sdf(points), dtype=np.float32).reshape(-1)

@@ -1,0 +1,44 @@
+"""Marching cubes on exact grid coordinates, coarse to fine, and clear failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.meshing import extract_mesh
+from sdfrender.mesh_metrics import mesh_metrics
+
+
+def sphere(radius=0.6, centre=(0.1, -0.05, 0.0)):
+    return lambda p: np.linalg.norm(p - np.asarray(centre, np.float32), axis=1) - radius
+
+
+def torus(p, major=0.5, minor=0.15):
+    q = np.stack([np.linalg.norm(p[:, [0, 2]], axis=1) - major, p[:, 1]], axis=1)
+    return np.linalg.norm(q, axis=1) - minor
+
+
+@pytest.mark.parametrize("resolution", [64, 128])
+def test_sphere_vertices_lie_within_half_a_voxel_of_the_radius(resolution):
+    result = extract_mesh(sphere(), resolution)
+    radii = np.linalg.norm(result.vertices - [0.1, -0.05, 0.0], axis=1)
+    assert result.ok and np.abs(radii - 0.6).max() < 0.5 * 2.0 / resolution
+    v, f = result.vertices, result.faces
+    outward = np.einsum("ij,ij->i", np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), v[f].mean(axis=1) - [0.1, -0.05, 0.0])
+    assert (outward > 0).all(), "faces must wind counter-clockwise seen from outside"
+
+
+@pytest.mark.parametrize("sdf", [sphere(), torus], ids=["sphere", "torus"])
+def test_coarse_to_fine_gives_the_dense_mesh_with_few_evaluations(sdf):
+    fine = extract_mesh(sdf, 128)
+    dense = extract_mesh(sdf, 128, coarse_to_fine=False)
+    normals = np.zeros_like(fine.vertices)  # Chamfer only
+    assert mesh_metrics(fine.vertices, normals, dense.vertices, normals)["chamfer_deepsdf"] < 1e-6
+    assert fine.evaluations < 0.2 * dense.evaluations
+
+
+def test_no_surface_is_a_result_not_a_crash():
+    result = extract_mesh(lambda p: np.full(len(p), 0.5), 32)
+    assert result.status == "no_surface" and "every grid point is outside" in result.message
+    assert len(result.faces) == 0
+    assert extract_mesh(lambda p: np.full(len(p), np.nan), 32).status == "no_surface"
