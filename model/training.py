@@ -140,11 +140,11 @@ def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, option
     for offset in range(0, len(order), training.scenes_per_batch):
         scenes = order[offset:offset + training.scenes_per_batch]
         mine = scenes[process.rank::process.world]
-        if process.world > 1 and len(scenes) < process.world:
-            continue  # too few scenes to give every process one
+        share = len(mine) * process.world / len(scenes)  # makes the mean over processes the mean over scenes
+        if not mine:  # fewer scenes than processes: take part in the gradient average with weight 0
+            mine = scenes[:1]
         batch = samples.batch(mine, training.samples_per_scene, epoch, training.seed).to(device)
         index = torch.tensor(mine, device=device)
-        share = len(mine) * process.world / len(scenes)  # makes the mean over processes the mean over scenes
         optimizer.zero_grad(set_to_none=True)
         model.codes.apply_max_norm()
         code_loss = training.code_regularization * ramp * model.codes.regularization(index).mean()

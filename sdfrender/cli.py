@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -56,7 +57,8 @@ def train_command(args: argparse.Namespace) -> int:
     options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet,
                            chunk_samples=args.chunk_samples)
     summary = train(resolve_spec(args.spec), samples, args.out, options)
-    print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
+    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
+        print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
     return EXIT_OK
 
 

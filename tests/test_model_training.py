@@ -80,7 +80,9 @@ def test_resumed_run_ends_where_an_uninterrupted_run_ends(four_shapes, tmp_path)
 def test_two_processes_match_one(four_shapes, tmp_path):
     _, layout = four_shapes
     spec_file = tmp_path / "spec.json"
-    spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 3}}))
+    # 3 scenes per batch over 4 shapes: batches of 3 and 1 scenes, so the processes get unequal
+    # shares and one of them none at all (it joins the gradient average with weight 0).
+    spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 3, "scenes_per_batch": 3}}))
     common = ["-m", "sdfrender", "train", "--spec", str(spec_file), "--data", str(layout.root), "--device", "cpu", "--quiet"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, *common, "--out", str(tmp_path / "one")], check=True, env=env)
