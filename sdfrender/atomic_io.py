@@ -49,6 +49,15 @@ def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
         np.savez(handle, **arrays)
 
 
+def write_ply(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """A triangle mesh as binary PLY, vertices and faces exactly as given."""
+    import trimesh
+
+    data = trimesh.Trimesh(vertices, faces, process=False).export(file_type="ply")
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
+
+
 def stale_temporaries(folder: Path) -> list[Path]:
     """Temporaries left behind by interrupted writes below ``folder``."""
     return [path for path in folder.rglob(f"*{TEMP_MARK}*") if path.is_file()]

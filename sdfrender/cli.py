@@ -56,9 +56,40 @@ def train_command(args: argparse.Namespace) -> int:
     samples = ShapeSamples.load(shape_ids, [layout.samples(shape_id) for shape_id in shape_ids])
     options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet,
                            chunk_samples=args.chunk_samples)
+    from .reconstruct import record_dataset
+
     summary = train(resolve_spec(args.spec), samples, args.out, options)
+    if os.environ.get("RANK", "0") == "0":
+        record_dataset(args.out, args.data, args.split)
     if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
         print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
+    return EXIT_OK
+
+
+def reconstruct_command(args: argparse.Namespace) -> int:
+    from model.fitting import FitSpec
+
+    from .reconstruct import default_precision, reconstruct
+
+    precision = default_precision() if args.precision == "auto" else args.precision
+    fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2, precision=precision)
+    manifest = reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit,
+                           args.original_frame, progress=not args.quiet)
+    failed = [record["error"] for record in manifest["shapes"].values() if record["status"] != "ok"]
+    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {args.split!r}, {len(failed)} failed; "
+          f"in {args.experiment / 'reconstructions' / args.split}")
+    for error in failed:
+        print(f"  failed: {error}", file=sys.stderr)
+    return EXIT_FAILURES if failed else EXIT_OK
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+
+    report = evaluate(args.experiment, args.split, args.data)
+    print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {args.experiment / 'eval' / 'metrics.json'}")
+    for name, values in report["summary"].items():
+        print(f"  {name:<20} mean {values['mean']:.4f}  median {values['median']:.4f}")
     return EXIT_OK
 
 
@@ -135,6 +166,36 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
     trainer.set_defaults(run=train_command)
 
+    fitter = commands.add_parser(
+        "reconstruct",
+        help="fit codes to a split's shapes with the network frozen, and mesh them",
+        description="Test-time optimization (DeepSDF's recipe) of every shape of a split, then coarse-to-fine "
+        "marching cubes. Resumable; outputs in EXP/reconstructions/<split>/.",
+    )
+    fitter.add_argument("experiment", type=Path, help="experiment folder made by train")
+    fitter.add_argument("--split", default="test", help="split of the dataset to reconstruct (default: test)")
+    fitter.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
+    fitter.add_argument("--input", choices=["sdf", "points"], default="sdf",
+                        help="sdf: fit the SDF samples; points: fit the surface point cloud with normals "
+                        "(0 on the points, +-0.005 along the normals) (default: sdf)")
+    fitter.add_argument("--iterations", type=int, default=800, help="Adam iterations; lr drops 10x half-way (default: 800)")
+    fitter.add_argument("--samples", type=int, default=8000, help="samples per iteration (default: 8000)")
+    fitter.add_argument("--lr", type=float, default=5e-3, help="learning rate (default: 5e-3)")
+    fitter.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                        help="auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
+    fitter.add_argument("--resolution", type=int, default=256, help="marching-cubes cells per axis (default: 256)")
+    fitter.add_argument("--original-frame", action="store_true", help="also write meshes in each input mesh's frame")
+    fitter.add_argument("--quiet", action="store_true", help="no progress bar")
+    fitter.set_defaults(run=reconstruct_command)
+
+    evaluator = commands.add_parser(
+        "evaluate", help="mesh metrics of a split's reconstructions: EXP/eval/metrics.json and metrics.csv"
+    )
+    evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
+    evaluator.add_argument("--split", default="test", help="(default: test)")
+    evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
+    evaluator.set_defaults(run=evaluate_command)
+
     scorer = commands.add_parser(
         "metrics",
         help="score a predicted mesh or point cloud against a ground truth (Chamfer, normal consistency, F-score)",
@@ -170,12 +231,16 @@ def main(argv: list[str] | None = None) -> int:
     from .doctor import EnvironmentProblem
     from .mesh_loading import MeshError
     from .prepare import PrepareError
+    from .reconstruct import ReconstructError
     from .splits import SplitError
 
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (CheckpointError, EnvironmentProblem, MeshError, PrepareError, SampleError, SpecError, SplitError, TrainingError) as error:
+    except (
+        CheckpointError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, SampleError, SpecError, SplitError,
+        TrainingError,
+    ) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic_io import atomic_open, stale_temporaries, write_json, write_npz
+from .atomic_io import stale_temporaries, write_json, write_npz, write_ply
 from .config_cli import option
 from .dataset_layout import DatasetLayout
 from .mesh_loading import MeshError, TriangleMesh, load_mesh
@@ -114,7 +114,7 @@ def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed
         sampled = time.perf_counter()
         write_npz(layout.normalization(shape.shape_id), **normalization.to_npz_dict())
         write_npz(layout.surface(shape.shape_id), points=surface_points.astype(np.float32), normals=surface_normals.astype(np.float32))
-        _write_ply(layout.mesh(shape.shape_id), mesh)
+        write_ply(layout.mesh(shape.shape_id), mesh.vertices, mesh.faces)
         write_npz(layout.samples(shape.shape_id), pos=pos, neg=neg)
     except MeshError as error:
         return {**record, "status": "failed", "error": str(error)}
@@ -169,14 +169,6 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
 
 def _init_worker(threads: int) -> None:
     os.environ["IGL_NUM_THREADS"] = str(threads)  # read by libigl on first use
-
-
-def _write_ply(path: Path, mesh: TriangleMesh) -> None:
-    import trimesh
-
-    data = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="ply")
-    with atomic_open(path, "wb") as handle:
-        handle.write(data)
 
 
 def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> bool:

@@ -1,0 +1,119 @@
+"""Reconstruction (test-time fitting + meshing) and evaluation of a split, end to end on a tiny model."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import model.meshing
+from model.checkpoint import load_trained
+from model.fitting import FitSpec, fit_shape, surface_point_samples
+from model.training import train
+from sdfrender.cli import main
+from sdfrender.mesh_metrics import METRIC_NAMES
+from sdfrender.normalization import Normalization
+from sdfrender.reconstruct import ReconstructionLayout, record_dataset
+
+from .test_model_training import four_shapes, quiet, spec  # noqa: F401  (fixture)
+
+FAST = ["--iterations", "40", "--resolution", "32", "--quiet", "--split", "train"]
+
+
+@pytest.fixture(scope="module")
+def trained(four_shapes, tmp_path_factory):  # noqa: F811
+    samples, layout = four_shapes
+    experiment = tmp_path_factory.mktemp("experiment")
+    train(spec(training={"epochs": 60}), samples, experiment, quiet())
+    record_dataset(experiment, layout.root, "train")
+    return experiment, samples
+
+
+def test_fitting_a_code_lowers_the_loss_and_leaves_the_network_alone(trained):
+    experiment, samples = trained
+    network_model, _, experiment_spec = load_trained(experiment)
+    before = {name: value.clone() for name, value in network_model.network.state_dict().items()}
+    fitted, losses = fit_shape(network_model.network, experiment_spec.training, samples.positive[0], samples.negative[0],
+                               FitSpec(iterations=200, lr_drop_at=150, samples=4000))
+    # The tiny model leaves little for a code to explain (loss 0.035 -> 0.031); a broken fit stays flat.
+    assert np.mean(losses[-10:]) < 0.95 * np.mean(losses[:10]), losses[::20]
+    assert all(torch.equal(before[name], value) for name, value in network_model.network.state_dict().items())
+
+
+def test_point_cloud_samples_straddle_the_surface():
+    points, normals = torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).repeat(5, 1)
+    positive, negative = surface_point_samples(points, normals, offset=0.01)
+    assert (positive[:, 3] >= 0).all() and (negative[:, 3] < 0).all()
+    assert torch.allclose(negative[:, 2], torch.full((5,), -0.01))
+
+
+def test_reconstruct_and_evaluate_a_split(trained, capsys):
+    experiment, samples = trained
+    assert main(["reconstruct", str(experiment), *FAST]) == 0
+    layout = ReconstructionLayout(experiment, "train")
+    manifest = json.loads(layout.manifest.read_text())
+    assert sorted(manifest["shapes"]) == samples.shape_ids
+    for shape_id, record in manifest["shapes"].items():
+        assert record["status"] == "ok" and layout.mesh(shape_id).is_file() and layout.code(shape_id).is_file()
+    stamp = layout.mesh(samples.shape_ids[0]).stat().st_mtime_ns
+    assert main(["reconstruct", str(experiment), *FAST]) == 0  # resumes: nothing to redo
+    assert layout.mesh(samples.shape_ids[0]).stat().st_mtime_ns == stamp
+
+    assert main(["evaluate", str(experiment), "--split", "train"]) == 0
+    report = json.loads((experiment / "eval" / "metrics.json").read_text())
+    assert report["shapes_ok"] == 4 and set(report["summary"]) == set(METRIC_NAMES)
+    assert all(set(values) == {"mean", "median"} for values in report["summary"].values())
+    assert "x1000" in report["conventions"]["chamfer_deepsdf"]
+    rows = list(csv.DictReader((experiment / "eval" / "metrics.csv").open()))
+    assert len(rows) == 4 and float(rows[0]["chamfer_deepsdf"]) >= 0
+
+
+def copy_trained(experiment, destination):
+    shutil.copytree(experiment, destination, ignore=shutil.ignore_patterns("reconstructions", "eval"))
+    return destination
+
+
+def test_reconstruct_from_points_and_in_the_original_frame(trained, four_shapes, tmp_path):  # noqa: F811
+    experiment, samples = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    assert main(["reconstruct", str(copy), *FAST, "--input", "points", "--original-frame"]) == 0
+    layout = ReconstructionLayout(copy, "train")
+    shape_id = samples.shape_ids[0]
+    normalized = trimesh.load(layout.mesh(shape_id), process=False).vertices
+    original = trimesh.load(layout.mesh(shape_id, True), process=False).vertices
+    normalization = Normalization.from_npz(np.load(four_shapes[1].normalization(shape_id)))
+    np.testing.assert_allclose(original, normalization.invert(normalized), atol=1e-5)
+
+
+def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path, monkeypatch, capsys):
+    experiment, samples = trained
+    real = model.meshing.extract_mesh
+    calls = []
+
+    def second_is_empty(sdf, resolution=256, **kwargs):
+        calls.append(1)
+        return real(lambda p: np.full(len(p), 0.5, np.float32) if len(calls) == 2 else sdf(p), resolution, **kwargs)
+
+    monkeypatch.setattr(model.meshing, "extract_mesh", second_is_empty)
+    out = copy_trained(experiment, tmp_path / "exp")
+    assert main(["reconstruct", str(out), *FAST]) == 1
+    assert "no surface found" in capsys.readouterr().err
+    manifest = json.loads(ReconstructionLayout(out, "train").manifest.read_text())["shapes"]
+    assert manifest[samples.shape_ids[1]]["status"] == "failed" and sum(r["status"] == "ok" for r in manifest.values()) == 3
+    assert main(["evaluate", str(out), "--split", "train"]) == 0
+    assert json.loads((out / "eval" / "metrics.json").read_text())["shapes_failed"] == 1
+
+
+def test_clear_errors_for_missing_pieces(trained, tmp_path, capsys):
+    experiment, _ = trained
+    assert main(["evaluate", str(experiment), "--split", "test"]) == 2
+    assert "no reconstructions of split 'test'; run 'sdfrender reconstruct" in capsys.readouterr().err
+    assert main(["reconstruct", str(experiment), "--split", "val", "--quiet"]) == 2
+    assert "no split 'val'" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path), "--quiet"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
