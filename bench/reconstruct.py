@@ -1,0 +1,60 @@
+"""Seconds per shape for test-time fitting and for meshing, and the SDF evaluations meshing uses.
+
+Runs `sdfrender reconstruct`'s two steps on the first --shapes shapes of a
+split, in one run: DeepSDF's fit (800 iterations of 8000 samples) and
+coarse-to-fine marching cubes at --resolution, whose evaluations are
+compared with the (resolution + 1)^3 points of a dense grid.
+
+    python bench/reconstruct.py EXP [--data DATA] [--split test] [--shapes 4] [--resolution 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from model.checkpoint import load_trained  # noqa: E402
+from model.field import ShapeField  # noqa: E402
+from model.fitting import FitSpec, fit_shape  # noqa: E402
+from model.meshing import extract_mesh  # noqa: E402
+from model.samples import ShapeSamples  # noqa: E402
+from sdfrender.reconstruct import default_precision, experiment_dataset  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiment", type=Path)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--shapes", type=int, default=4)
+    parser.add_argument("--resolution", type=int, default=256)
+    args = parser.parse_args()
+    model, _, spec = load_trained(args.experiment)
+    dataset = experiment_dataset(args.experiment, args.data)
+    fit = FitSpec(precision=default_precision())
+    print(f"fit: {fit.iterations} iterations x {fit.samples} samples, {fit.precision}; meshing at N = {args.resolution}")
+    print(f"{'shape':<28}{'fit s':>8}{'mesh s':>8}{'total s':>9}{'evaluations':>13}{'of dense':>10}")
+    rows = []
+    for shape_id in dataset.split_shapes(args.split)[: args.shapes]:
+        samples = ShapeSamples.load([shape_id], [dataset.samples(shape_id)])
+        start = time.perf_counter()
+        fitted, _ = fit_shape(model.network, spec.training, samples.positive[0], samples.negative[0], fit)
+        fitted_at = time.perf_counter()
+        mesh = extract_mesh(ShapeField(fitted, 0).evaluate, args.resolution)
+        meshed_at = time.perf_counter()
+        rows.append((fitted_at - start, meshed_at - fitted_at, mesh.evaluations / mesh.dense_evaluations))
+        print(f"{shape_id:<28}{rows[-1][0]:>8.1f}{rows[-1][1]:>8.1f}{rows[-1][0] + rows[-1][1]:>9.1f}"
+              f"{mesh.evaluations:>13,}{rows[-1][2]:>10.1%}", flush=True)
+    fit_s, mesh_s, share = np.median(np.array(rows), axis=0)
+    print(f"median: fit {fit_s:.1f} s, mesh {mesh_s:.1f} s, total {fit_s + mesh_s:.1f} s per shape; "
+          f"meshing evaluates {share:.1%} of the dense grid")
+
+
+if __name__ == "__main__":
+    main()
