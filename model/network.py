@@ -14,7 +14,7 @@ from .attention import AttentionConditioner
 from .decoder import DeepSDFDecoder
 from .encoding import PositionalEncoding
 from .local_codes import ShapeCodes
-from .spec import NetworkSpec, TrainingSpec
+from .spec import NetworkSpec, SpecError, TrainingSpec
 
 
 class SDFNetwork(nn.Module):
@@ -31,6 +31,12 @@ class SDFNetwork(nn.Module):
                 spec.attention, spec.latent_size, features, spec.attention_tokens, spec.attention_width, spec.attention_heads
             )
             decoder_input = self.conditioner.output_size + features
+        for layer in spec.latent_in:
+            if spec.hidden[layer - 1] <= decoder_input:
+                raise SpecError(
+                    f"invalid network.hidden: layer {layer - 1} ({spec.hidden[layer - 1]} wide) must be wider than the "
+                    f"decoder input ({decoder_input}) re-joined before layer {layer} (network.latent_in)"
+                )
         self.decoder = DeepSDFDecoder(decoder_input, spec.hidden, spec.latent_in, spec.dropout, spec.weight_norm)
 
     def forward(self, codes: torch.Tensor, features: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ import torch
 import trimesh
 
 from model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
+from model.network import SDFNetwork
 from model.samples import SampleError, ShapeSamples
 from model.spec import SpecError, load_spec, spec_from_dict
 from model.training import TrainingError, TrainOptions, train
@@ -139,6 +140,8 @@ def test_bad_specs_name_the_key_and_the_allowed_values(tmp_path):
         spec_from_dict({"training": {"samples_per_scene": "many"}})
     with pytest.raises(SpecError, match="unknown section 'optimizer'"):
         spec_from_dict({"optimizer": {}})
+    with pytest.raises(SpecError, match="must be wider than the decoder input"):
+        SDFNetwork(spec_from_dict({"network": {"latent_size": 64, "hidden": [32, 32], "latent_in": [1]}}).network)
     broken = tmp_path / "broken.json"
     broken.write_text("{")
     with pytest.raises(SpecError, match="not valid JSON"):

@@ -14,6 +14,8 @@ import trimesh
 import model.meshing
 from model.checkpoint import load_trained
 from model.fitting import FitSpec, fit_shape, surface_point_samples
+from model.network import SDFNetwork
+from model.spec import spec_from_dict
 from model.training import train
 from sdfrender.cli import main
 from sdfrender.mesh_metrics import METRIC_NAMES
@@ -117,3 +119,18 @@ def test_clear_errors_for_missing_pieces(trained, tmp_path, capsys):
     assert "no split 'val'" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--quiet"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_fitting_a_local_variant_fits_its_mlp_too():
+    local = spec_from_dict({"network": {"latent_size": 16, "hidden": [64, 64], "latent_in": [1], "dropout": 0.0,
+                                        "attention": "self", "attention_tokens": 4, "attention_width": 16,
+                                        "attention_heads": 2, "positional_frequencies": 3, "local_codes": True,
+                                        "local_hidden": 8}})
+    torch.manual_seed(0)
+    network = SDFNetwork(local.network)
+    points = torch.rand(4000, 3) * 2 - 1
+    rows = torch.cat([points, (points.norm(dim=1) - 0.5)[:, None]], dim=1)
+    fitted, losses = fit_shape(network, local.training, rows[rows[:, 3] > 0], rows[rows[:, 3] <= 0],
+                               FitSpec(iterations=30, samples=1000))
+    assert fitted.codes.local and fitted.codes.w2.abs().sum() > 0  # the shape's MLP moved off its zero start
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
