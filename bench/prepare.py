@@ -27,12 +27,10 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sdfrender.mesh_loading import TriangleMesh, load_mesh  # noqa: E402
 from sdfrender.mesh_sources import ShapeSource  # noqa: E402
-from sdfrender.normalization import Normalization  # noqa: E402
-from sdfrender.prepare import prepare_shape  # noqa: E402
+from sdfrender.prepare import load_normalized, prepare_shape  # noqa: E402
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
-from sdfrender.signed_distance import orient_faces, signed_distance, unsigned_distance, winding_number  # noqa: E402
+from sdfrender.signed_distance import signed_distance, unsigned_distance, winding_number  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
 DEFAULT_MESHES = [REPO / "scenes/meshes/cc0/spot.obj", REPO / "scenes/meshes/cc0/bob.obj"] + [
@@ -75,9 +73,7 @@ def main() -> None:
     ratios = []
     with tempfile.TemporaryDirectory() as scratch:
         for path in args.meshes:
-            loaded = load_mesh(path)
-            normalization = Normalization.fit(loaded.vertices)
-            mesh = orient_faces(TriangleMesh(normalization.apply(loaded.vertices), loaded.faces))
+            mesh, _ = load_normalized(path)
             points = sample_sdf_points(mesh, config, np.random.default_rng(0))
             ours, ours_seconds = timed(signed_distance, mesh, points)
             _, direct_seconds = timed(igl_direct, mesh, points)

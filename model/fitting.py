@@ -8,7 +8,7 @@ with standard deviation 0.01. The same forward pass as training is used.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -46,8 +46,7 @@ def fit_shape(network: SDFNetwork, training: TrainingSpec, positive: torch.Tenso
     """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration."""
     torch.manual_seed(fit.seed)
     network.eval().requires_grad_(False)
-    fitted_training = TrainingSpec(**{**training.__dict__, "code_init_std": fit.init_std})
-    model = AutoDecoder(network, new_codes(network, fitted_training, 1))
+    model = AutoDecoder(network, new_codes(network, replace(training, code_init_std=fit.init_std), 1))
     samples = ShapeSamples(["fit"], [positive], [negative])
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
     index = torch.zeros(1, dtype=torch.long)

@@ -98,16 +98,21 @@ def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSumm
     return summary
 
 
+def load_normalized(path: Path | str) -> tuple[TriangleMesh, Normalization]:
+    """A mesh file as ``prepare`` samples it: in the unit-sphere frame, faces oriented; and its normalization."""
+    mesh = load_mesh(path)
+    normalization = Normalization.fit(mesh.vertices)
+    return orient_faces(TriangleMesh(normalization.apply(mesh.vertices), mesh.faces)), normalization
+
+
 def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed: int) -> dict:
     """Prepare one shape; return its manifest record (never raises for bad meshes)."""
     layout = DatasetLayout(root)
     record = {"shape_id": shape.shape_id, "source": str(shape.path)}
     start = time.perf_counter()
     try:
-        mesh = load_mesh(shape.path)
+        mesh, normalization = load_normalized(shape.path)
         loaded = time.perf_counter()
-        normalization = Normalization.fit(mesh.vertices)
-        mesh = orient_faces(TriangleMesh(normalization.apply(mesh.vertices), mesh.faces))
         rng = np.random.default_rng([seed, zlib.crc32(shape.shape_id.encode())])
         surface_points, surface_normals = sample_surface(mesh, sampling.surface_samples, rng)
         pos, neg = sample_sdf(mesh, sampling, rng)

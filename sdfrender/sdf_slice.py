@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .mesh_loading import TriangleMesh, load_mesh
-from .normalization import Normalization
-from .signed_distance import orient_faces, signed_distance
+from .mesh_loading import TriangleMesh
+from .prepare import load_normalized
+from .signed_distance import signed_distance
 
 AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -50,9 +50,7 @@ def write_slice(mesh_path: Path, out: Path, axis: str = "z", offset: float = 0.0
 
     from .atomic_io import atomic_open
 
-    mesh = load_mesh(mesh_path)
-    normalization = Normalization.fit(mesh.vertices)
-    mesh = orient_faces(TriangleMesh(normalization.apply(mesh.vertices), mesh.faces))
+    mesh, _ = load_normalized(mesh_path)
     sdf = slice_sdf(mesh, axis, offset, resolution)
     with atomic_open(out, "wb") as handle:
         handle.write(iio.imwrite("<bytes>", colorize_sdf(sdf), extension=".png"))

@@ -11,9 +11,9 @@ from .normalization import Normalization
 from .sdf_samples import sample_surface
 
 
-def read_surface(path: Path | str, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` area-weighted samples of a mesh, or (up to ``count`` of) the points of an .npz
-    with ``points`` and ``normals`` (the dataset's ``surface/`` files)."""
+def read_surface(path: Path | str, count: int | None, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` area-weighted samples of a mesh, or (up to ``count`` of; None: all) the points of
+    an .npz with ``points`` and ``normals`` (the dataset's ``surface/`` files)."""
     path = Path(path)
     if path.suffix.lower() == ".npz":
         try:
@@ -23,6 +23,8 @@ def read_surface(path: Path | str, count: int, rng: np.random.Generator) -> tupl
             raise MeshError(path, f"not a point file with 'points' and 'normals' ({error})") from None
         if len(points) == 0 or points.shape != normals.shape:
             raise MeshError(path, "needs non-empty 'points' and 'normals' of the same shape")
+        if count is None or count >= len(points):
+            return points, normals
         keep = rng.permutation(len(points))[:count]
         return points[keep], normals[keep]
     return sample_surface(load_mesh(path), count, rng)
@@ -38,7 +40,7 @@ def mesh_normalization(path: Path | str) -> Normalization:
     """The unit-sphere normalization ``prepare`` would give this shape."""
     path = Path(path)
     if path.suffix.lower() == ".npz":
-        points, _ = read_surface(path, 10**9, np.random.default_rng(0))
+        points, _ = read_surface(path, count=None, rng=None)
         return Normalization.fit(points)
     return Normalization.fit(load_mesh(path).vertices)
 

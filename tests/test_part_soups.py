@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sdfrender.mesh_loading import TriangleMesh, load_mesh
-from sdfrender.normalization import Normalization
+from sdfrender.mesh_loading import TriangleMesh
+from sdfrender.prepare import load_normalized
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.sdf_slice import colorize_sdf, slice_sdf
-from sdfrender.signed_distance import orient_faces, signed_distance
+from sdfrender.signed_distance import signed_distance
 
 from .conftest import SHARED_DATA
 
@@ -41,8 +41,7 @@ def has_closed_part(mesh: TriangleMesh) -> bool:
 def check_signs(name: str) -> None:
     import imageio.v3 as iio
 
-    mesh = load_mesh(SHARED_DATA / "shapes" / name)
-    mesh = orient_faces(TriangleMesh(Normalization.fit(mesh.vertices).apply(mesh.vertices), mesh.faces))
+    mesh, _ = load_normalized(SHARED_DATA / "shapes" / name)
     config = SamplingConfig(samples=20_000)
     points = sample_sdf_points(mesh, config, np.random.default_rng(0))
     sdf = signed_distance(mesh, points)
