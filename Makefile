@@ -22,7 +22,7 @@ $(VENV)/.installed: pyproject.toml
 
 demo: setup
 	$(BIN)/sdfrender doctor
-	$(BIN)/sdfrender prepare scenes/meshes --out out/demo/data
+	$(BIN)/sdfrender demo --out out/demo
 
 test: setup
 	$(BIN)/python -m pytest

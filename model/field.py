@@ -6,10 +6,14 @@ reach into a network's modules.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+
 import numpy as np
 import torch
+from torch.nn.utils import parametrize
 
-from .network import AutoDecoder
+from .network import AutoDecoder, SDFNetwork
 
 
 class ShapeField:
@@ -19,29 +23,46 @@ class ShapeField:
         self.model = model.eval()
         self.shape_index = shape_index
         self.spec = model.network.spec
+        self.dtype = next(model.parameters()).dtype
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> sdf (N,); differentiable with respect to the points."""
         index = torch.tensor([self.shape_index], device=points.device)
-        return self.model(points[None], index)[0]
+        return self.model(points[None].to(self.dtype), index)[0]
+
+    def for_inference(self, dtype: torch.dtype = torch.float32) -> "ShapeField":
+        """A copy for fast repeated evaluation: the same function, built without weight norm
+        (its weights folded in) and without dropout, no parameter gradients, parameters in
+        ``dtype`` (bf16 avoids autocast's per-call weight casts). Gradients with respect to
+        the points still flow."""
+        network = SDFNetwork(dataclasses.replace(self.spec, weight_norm=False, dropout=0.0))
+        network.load_state_dict(_folded_state(self.model.network))
+        model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False)
+        return ShapeField(model.to(dtype), self.shape_index)
 
     def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
         """SDF of many points without gradients, in chunks (results do not depend on the chunking)."""
         device = next(self.model.parameters()).device
-        with torch.no_grad():
+        with torch.no_grad(), parametrize.cached():  # weight norm computed once, not per chunk
             parts = [self(torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=device))
                      for start in range(0, len(points), chunk)]
         return torch.cat(parts).cpu().numpy() if parts else np.zeros(0, np.float32)
 
     def export(self) -> dict[str, np.ndarray]:
         """Every tensor the forward pass needs, weight norm folded in, and this shape's code."""
-        network, codes = self.model.network, self.model.codes
-        tensors = {name: value for name, value in network.state_dict().items() if ".parametrizations." not in name}
-        for name, module in network.named_modules():
-            if hasattr(module, "parametrizations"):
-                tensors[f"{name}.weight"] = module.weight
+        codes = self.model.codes
+        tensors = _folded_state(self.model.network)
         tensors["code.latent"] = codes.latent(torch.tensor([self.shape_index]))[0]  # max-norm applied
         if codes.local:
             for name in ("w1", "b1", "w2", "b2"):
                 tensors[f"code.{name}"] = getattr(codes, name)[self.shape_index]
         return {name: value.detach().cpu().numpy() for name, value in tensors.items()}
+
+
+def _folded_state(network: SDFNetwork) -> dict[str, torch.Tensor]:
+    """The network's tensors with weight norm folded in, named as in a network built without it."""
+    tensors = {name: value for name, value in network.state_dict().items() if ".parametrizations." not in name}
+    for name, module in network.named_modules():
+        if hasattr(module, "parametrizations"):
+            tensors[f"{name}.weight"] = module.weight.detach()
+    return tensors

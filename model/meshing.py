@@ -6,10 +6,11 @@ with the same spacing and origin (DeepSDF's own script shifts them by up to
 a voxel). Coarse to fine: the SDF is first evaluated at the corners of blocks
 of ``block`` x ``block`` x ``block`` cells; a block is refined (all its grid
 points evaluated) only where every corner is within the block diagonal (times
-``safety``) of the surface. A true SDF is 1-Lipschitz, so in every other
+``safety``) of the surface (:func:`surface_blocks`, which the renderer uses
+for empty-space skipping too). A true SDF is 1-Lipschitz, so in every other
 block the farthest corner's ball covers the block, which gets that corner's
-sign: the mesh is
-the one a dense evaluation would give (tested), at a fraction of the cost.
+sign: the mesh is the one a dense evaluation would give (tested), at a
+fraction of the cost.
 """
 
 from __future__ import annotations
@@ -56,18 +57,33 @@ def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 4, safety
     return _marching_cubes(volume, axis, evaluations, samples**3)
 
 
+def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_block: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+    """Which of blocks^3 cubes tiling [-1, 1]^3 may hold surface, from the SDF at their corners.
+
+    A block holding a surface point has every corner within one block
+    diagonal of it (a true SDF is 1-Lipschitz; ``safety`` allows for learned
+    ones), so a block with a corner farther than ``safety`` diagonals is
+    empty and has that corner's sign everywhere. With ``coarse_block`` > 1
+    the corners are found coarse to fine (only near the surface of blocks
+    ``coarse_block`` times larger). Returns (may_hold_surface, sign of the
+    empty blocks, SDF evaluations)."""
+    axis = grid_coordinates(blocks)
+    if coarse_block > 1:
+        corners, evaluations = _coarse_to_fine_volume(sdf, axis, coarse_block, safety)
+    else:
+        corners = _evaluate(sdf, _points(axis, axis, axis)).reshape((blocks + 1,) * 3)
+        evaluations = corners.size
+    diagonal = np.sqrt(3.0) * (axis[1] - axis[0])
+    stacked = np.stack([corners[dx:blocks + dx, dy:blocks + dy, dz:blocks + dz]
+                        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    farthest = np.take_along_axis(stacked, np.abs(stacked).argmax(axis=0)[None], axis=0)[0]
+    return np.abs(farthest) <= safety * diagonal, np.where(farthest < 0, -1.0, 1.0), evaluations
+
+
 def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safety: float):
     samples = len(axis)
-    coarse_axis = axis[::block]
-    coarse = _evaluate(sdf, _points(coarse_axis, coarse_axis, coarse_axis)).reshape((len(coarse_axis),) * 3)
-    diagonal = np.sqrt(3.0) * (coarse_axis[1] - coarse_axis[0])
-    # A block holding a surface point has every corner within one diagonal of it. So a block
-    # with a corner farther than that is empty and has that corner's sign everywhere.
-    corners = np.stack([coarse[dx:len(coarse) - 1 + dx, dy:len(coarse) - 1 + dy, dz:len(coarse) - 1 + dz]
-                        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
-    farthest = np.take_along_axis(corners, np.abs(corners).argmax(axis=0)[None], axis=0)[0]
-    refine = np.abs(farthest) <= safety * diagonal
-    sign = np.where(farthest < 0, -1.0, 1.0)
+    refine, sign, coarse_evaluations = surface_blocks(sdf, (samples - 1) // block, safety)
+    diagonal = np.sqrt(3.0) * (axis[block] - axis[0])
     volume = np.repeat(np.repeat(np.repeat(sign, block, 0), block, 1), block, 2)
     volume = np.pad(volume, ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)
     evaluate = np.zeros((samples,) * 3, dtype=bool)
@@ -75,7 +91,7 @@ def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safet
         evaluate[bx * block:(bx + 1) * block + 1, by * block:(by + 1) * block + 1, bz * block:(bz + 1) * block + 1] = True
     index = np.argwhere(evaluate)
     volume[evaluate] = _evaluate(sdf, axis[index].astype(np.float32))
-    return volume, coarse.size + len(index)
+    return volume, coarse_evaluations + len(index)
 
 
 def _marching_cubes(volume: np.ndarray, axis: np.ndarray, evaluations: int, dense: int) -> MeshingResult:

@@ -86,10 +86,12 @@ def reconstruct_command(args: argparse.Namespace) -> int:
 def evaluate_command(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
 
-    report = evaluate(args.experiment, args.split, args.data)
+    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
+                      rig=args.rig, progress=not args.quiet)
     print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {args.experiment / 'eval' / 'metrics.json'}")
     for name, values in report["summary"].items():
-        print(f"  {name:<20} mean {values['mean']:.4f}  median {values['median']:.4f}")
+        if values["mean"] is not None:
+            print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
     return EXIT_OK
 
 
@@ -114,6 +116,58 @@ def metrics_command(args: argparse.Namespace) -> int:
         },
     }
     print(json.dumps(report, indent=2))
+    return EXIT_OK
+
+
+def render_command(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .render import render_turntable
+    from .render_backend import use_backend
+    from .rigs import load_rig
+
+    from .render import RenderError
+
+    rig = load_rig(args.rig).with_overrides(args.frames, args.resolution)
+    if args.mesh is None and args.shape is None:
+        raise RenderError("give --shape ID (a shape of --experiment, default: the shipped model) or --mesh PATH")
+    use_backend(args.device)
+    evaluator = args.evaluator
+    if args.mesh is not None:
+        from .prepare import load_normalized
+
+        mesh, _ = load_normalized(args.mesh)
+        out = args.out or Path("renders") / args.mesh.stem / rig.name
+        report = render_turntable(rig, out, gt_mesh=(mesh.vertices, mesh.faces), label=args.mesh.name, progress=not args.quiet)
+    else:
+        from .experiment_shapes import load_shape
+        from .shipped_default import shipped_experiment
+
+        experiment = args.experiment or shipped_experiment()
+        shape = load_shape(experiment, args.shape)
+        if shape.gt_mesh is None:
+            print(f"warning: {args.shape}: its dataset's GT mesh is not at hand; rendering the neural SDF alone", file=sys.stderr)
+        out = args.out or experiment / "renders" / args.shape / rig.name
+        report = render_turntable(rig, out, shape.field, shape.gt_mesh, evaluator, label=args.shape, progress=not args.quiet)
+    seconds = [frame["seconds_neural"] for frame in report["frames"]]
+    print(f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out} "
+          f"(neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] else
+          f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out}")
+    if report["image_metrics"]:
+        print("  " + ", ".join(f"{name} {value:.4g}" for name, value in report["image_metrics"].items()))
+    return EXIT_OK
+
+
+def demo_command(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    report = run_demo(args.out, retrain=args.retrain, progress=not args.quiet)
+    eval_folder = args.out / "experiment" / "eval"
+    print(f"demo: {report['shapes_ok']} shapes of the {'retrained' if args.retrain else 'shipped'} default model evaluated; "
+          f"metrics in {eval_folder / 'metrics.json'}, turntables in {eval_folder / 'renders'}/<class>/<id>/turntable.gif")
+    for name, values in report["summary"].items():
+        if values["mean"] is not None:
+            print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
     return EXIT_OK
 
 
@@ -175,9 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
     fitter.add_argument("experiment", type=Path, help="experiment folder made by train")
     fitter.add_argument("--split", default="test", help="split of the dataset to reconstruct (default: test)")
     fitter.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
-    fitter.add_argument("--input", choices=["sdf", "points"], default="sdf",
+    fitter.add_argument("--input", choices=["sdf", "points", "learned"], default="sdf",
                         help="sdf: fit the SDF samples; points: fit the surface point cloud with normals "
-                        "(0 on the points, +-0.005 along the normals) (default: sdf)")
+                        "(0 on the points, +-0.005 along the normals); learned: no fitting, mesh the codes learned "
+                        "in training (training shapes only) (default: sdf)")
     fitter.add_argument("--iterations", type=int, default=800, help="Adam iterations; lr drops 10x half-way (default: 800)")
     fitter.add_argument("--samples", type=int, default=8000, help="samples per iteration (default: 8000)")
     fitter.add_argument("--lr", type=float, default=5e-3, help="learning rate (default: 5e-3)")
@@ -189,11 +244,19 @@ def build_parser() -> argparse.ArgumentParser:
     fitter.set_defaults(run=reconstruct_command)
 
     evaluator = commands.add_parser(
-        "evaluate", help="mesh metrics of a split's reconstructions: EXP/eval/metrics.json and metrics.csv"
+        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/metrics.json and metrics.csv",
+        description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
+        "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
+        "EXP/eval/renders/ and reused by later runs). Conventions: README, 'Metrics'.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", help="(default: test)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
+    evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
+    evaluator.add_argument("--evaluator", choices=["coopvec", "torch", "torch-bf16"], default="torch",
+                           help="SDF evaluator of the tracer, as for render (default: torch)")
+    evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
+    evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
     evaluator.set_defaults(run=evaluate_command)
 
     scorer = commands.add_parser(
@@ -209,6 +272,39 @@ def build_parser() -> argparse.ArgumentParser:
                         help="gt: normalize both with the GT's unit-sphere normalization; as-is: use coordinates as stored (default: gt)")
     scorer.add_argument("--seed", type=int, default=0, help="seed of the surface sampling (default: 0)")
     scorer.set_defaults(run=metrics_command)
+
+    renderer = commands.add_parser(
+        "render",
+        help="turntable renders of a neural SDF (Dr.Jit sphere tracing) beside its GT mesh (Mitsuba 3)",
+        description="Per frame: depth and normal EXRs, PNG previews and error maps of the neural SDF and the "
+        "ground-truth mesh seen through the same pixel-centre rays; a turntable GIF; render.json with timings "
+        "and image metrics. See README, 'Rendering'.",
+    )
+    renderer.add_argument("--shape", help="shape id <class>/<id>: a training or reconstructed shape of the experiment")
+    renderer.add_argument("--experiment", type=Path, help="experiment folder (default: the shipped default model)")
+    renderer.add_argument("--mesh", type=Path, help="render this mesh alone (normalized to the unit sphere as prepare does)")
+    renderer.add_argument("--rig", default="turntable", help="shipped rig name (turntable, evaluation) or rig JSON file (default: turntable)")
+    renderer.add_argument("--frames", type=int, help="override the rig's frame count")
+    renderer.add_argument("--resolution", type=int, help="override the rig's image size in pixels")
+    renderer.add_argument("--evaluator", choices=["coopvec", "torch", "torch-bf16"], default="torch",
+                          help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
+                          "fp32, or torch marching in bf16 with fp32 near the surface (default: torch, the fastest here)")
+    renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
+    renderer.add_argument("--out", type=Path, help="output folder (default: EXP/renders/<shape>/<rig>, or renders/<mesh>/<rig>)")
+    renderer.add_argument("--quiet", action="store_true", help="no progress bar")
+    renderer.set_defaults(run=render_command)
+
+    demo = commands.add_parser(
+        "demo", help="the whole loop on the shipped default model: prepare, mesh, render, evaluate (offline, minutes)",
+        description="Prepares the default model's shapes (the shipped CC0 meshes and generated solids), meshes the "
+        "model's codes, renders GT and neural turntables over the evaluation rig and writes mesh and image metrics. "
+        "Resumable.",
+    )
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
+    demo.add_argument("--retrain", action="store_true",
+                      help="train the default model from scratch (scenes/default/default.json) instead of using the shipped one")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.set_defaults(run=demo_command)
 
     slicer = commands.add_parser(
         "slice", help="write a PNG cross-section of a mesh's signed distance (to check signs by eye)"
@@ -231,15 +327,19 @@ def main(argv: list[str] | None = None) -> int:
     from .doctor import EnvironmentProblem
     from .mesh_loading import MeshError
     from .prepare import PrepareError
+    from .experiment_shapes import ShapeNotFound
     from .reconstruct import ReconstructError
+    from .render import RenderError
+    from .rigs import RigError
+    from .shipped_default import ShippedModelMissing
     from .splits import SplitError
 
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
     except (
-        CheckpointError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, SampleError, SpecError, SplitError,
-        TrainingError,
+        CheckpointError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, RenderError, RigError, SampleError,
+        ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,
     ) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

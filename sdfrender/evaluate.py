@@ -1,9 +1,14 @@
-"""``sdfrender evaluate``: mesh metrics of a split's reconstructions against the dataset's surface samples.
+"""``sdfrender evaluate``: mesh and image metrics of a split's reconstructions against the ground truth.
 
-Writes ``EXP/eval/metrics.json`` (conventions, summary mean and median per
-metric over the reconstructed shapes, counts, and one entry per shape,
-failures included) and ``EXP/eval/metrics.csv`` (one row per shape).
-Conventions: :mod:`sdfrender.mesh_metrics`.
+Mesh metrics compare each reconstruction's marching-cubes mesh with the
+dataset's surface samples (:mod:`sdfrender.mesh_metrics`). Image metrics
+compare the sphere-traced reconstructed SDF with Mitsuba's render of the
+dataset's GT mesh over the fixed views of the ``evaluation`` rig
+(:mod:`sdfrender.image_metrics`); those renders are kept in
+``EXP/eval/renders/<class>/<id>/``. Writes ``EXP/eval/metrics.json``
+(conventions, summary mean and median per metric over the reconstructed
+shapes, counts, and one entry per shape, failures included) and
+``EXP/eval/metrics.csv`` (one row per shape).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic_io import atomic_open, write_json
+from .image_metrics import IMAGE_METRIC_NAMES
 from .mesh_metrics import METRIC_NAMES, mesh_metrics
 from .reconstruct import ReconstructError, ReconstructionLayout, experiment_dataset
 from .surface_samples import read_surface
@@ -27,10 +33,15 @@ CONVENTIONS = {
     "chamfer_l1": "0.5 * (mean NN distance pred->gt + gt->pred), unit-sphere units",
     "normal_consistency": "0.5 * (mean |n_pred . n_gt(nn)| + gt->pred), 0..1",
     "fscore@t": "harmonic mean of precision (pred within t of gt) and recall (gt within t of pred), t in unit-sphere units",
+    "image metrics": "per view of the 'evaluation' rig (pixel-centre rays), then the mean over views: silhouette_iou; on "
+                     "pixels hit in both: depth_abs_mean and depth_rmse (ray distance, unit-sphere units), normal angles in "
+                     "degrees (mean, median) and the fractions within 11.25/22.5/30 degrees; GT normals are the mesh's "
+                     "triangle normals facing the camera",
 }
 
 
-def evaluate(experiment: Path, split: str, data: Path | None = None, points: int = 30000, seed: int = 0) -> dict:
+def evaluate(experiment: Path, split: str, data: Path | None = None, points: int = 30000, seed: int = 0,
+             images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True) -> dict:
     layout = ReconstructionLayout(Path(experiment), split)
     if not layout.manifest.is_file():
         raise ReconstructError(f"{experiment}: no reconstructions of split {split!r}; run 'sdfrender reconstruct {experiment} --split {split}' first")
@@ -45,11 +56,11 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
         predicted = read_surface(layout.mesh(shape_id), points, rng)
         truth = read_surface(dataset.surface(shape_id), points, rng)
         shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
+    if images:
+        _add_image_metrics(Path(experiment), dataset, shapes, evaluator, rig, progress)
     scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
-    summary = {
-        name: {"mean": float(np.mean([e[name] for e in scored])), "median": float(np.median([e[name] for e in scored]))}
-        for name in METRIC_NAMES
-    } if scored else {}
+    names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
+    summary = {name: _summary([entry[name] for entry in scored]) for name in names}
     report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
               "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
     out = Path(experiment) / "eval"
@@ -59,10 +70,58 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     return report
 
 
+def _summary(values: list[float]) -> dict[str, float]:
+    finite = [value for value in values if value is not None and np.isfinite(value)]
+    return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
+
+
+def _add_image_metrics(experiment: Path, dataset, shapes: dict, evaluator: str, rig_name: str, progress: bool) -> None:
+    """Render each reconstructed shape and its GT mesh over the rig; add the per-shape image metrics."""
+    from model.checkpoint import load_trained
+
+    from .experiment_shapes import load_shape
+    from .render import render_turntable
+    from .render_backend import use_backend
+    from .rigs import load_rig
+
+    use_backend("auto")
+    rig = load_rig(rig_name)
+    trained = load_trained(experiment)
+    for shape_id, entry in shapes.items():
+        if entry["status"] != "ok":
+            continue
+        out = experiment / "eval" / "renders" / shape_id
+        report = _finished_render(out, rig, evaluator, experiment, shape_id)
+        if report is None:
+            shape = load_shape(experiment, shape_id, trained)
+            report = render_turntable(rig, out, shape.field, dataset.mesh(shape_id), evaluator, label=shape_id, progress=progress)
+        entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
+
+
+def _finished_render(out: Path, rig, evaluator: str, experiment: Path, shape_id: str) -> dict | None:
+    """The render report of an earlier run with the same rig and evaluator, newer than the shape's code."""
+    from .experiment_shapes import reconstructed_ids
+
+    path = out / "render.json"
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    code = reconstructed_ids(experiment).get(shape_id)
+    fresh = code is not None and path.stat().st_mtime >= code.stat().st_mtime
+    same = report.get("rig") == rig.to_dict() and report.get("evaluator") == evaluator and report.get("image_metrics")
+    return report if fresh and same else None
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
 def _csv(shapes: dict) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["shape_id", "status", *METRIC_NAMES, "error"])
+    names = [*METRIC_NAMES, *IMAGE_METRIC_NAMES]
+    writer.writerow(["shape_id", "status", *names, "error"])
     for shape_id, entry in shapes.items():
-        writer.writerow([shape_id, entry["status"], *(entry.get(name, "") for name in METRIC_NAMES), entry.get("error", "")])
+        writer.writerow([shape_id, entry["status"], *("" if entry.get(name) is None else entry[name] for name in names),
+                         entry.get("error", "")])
     return buffer.getvalue()

@@ -80,12 +80,16 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
     from model.fitting import fit_shape
     from model.meshing import extract_mesh
 
-    model, _, spec = load_trained(experiment)
+    model, trained_ids, spec = load_trained(experiment)
     dataset = experiment_dataset(experiment, data)
     shape_ids = dataset.split_shapes(split)
+    untrained = sorted(set(shape_ids) - set(trained_ids))
+    if source == "learned" and untrained:
+        raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
+                               f"was not trained on, e.g. {', '.join(untrained[:3])}")
     layout = ReconstructionLayout(Path(experiment), split)
     manifest = json.loads(layout.manifest.read_text()) if layout.manifest.is_file() else {"shapes": {}}
-    settings = {"input": source, "resolution": resolution, "fit": fit.__dict__}
+    settings = {"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
@@ -94,20 +98,23 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
             continue
         record = {"status": "ok"}
-        try:
-            positive, negative = _fit_samples(dataset, shape_id, source)
-        except (OSError, KeyError, ValueError) as error:
-            manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its samples ({error})"}
-            bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
-            write_json(layout.manifest, manifest)
-            continue
         start = time.perf_counter()
-        fitted, losses = fit_shape(model.network, spec.training, positive, negative, fit)
+        if source == "learned":
+            fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
+        else:
+            try:
+                positive, negative = _fit_samples(dataset, shape_id, source)
+            except (OSError, KeyError, ValueError) as error:
+                manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its samples ({error})"}
+                bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
+                write_json(layout.manifest, manifest)
+                continue
+            fitted, losses = fit_shape(model.network, spec.training, positive, negative, fit)
         fitted_at = time.perf_counter()
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
         mesh = extract_mesh(ShapeField(fitted, 0).evaluate, resolution)
-        record.update(fit_loss=losses[-1], fit_seconds=round(fitted_at - start, 2),
+        record.update(fit_loss=losses[-1] if losses else None, fit_seconds=round(fitted_at - start, 2),
                       mesh_seconds=round(time.perf_counter() - fitted_at, 2),
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
         if mesh.ok:
@@ -121,6 +128,17 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         manifest["shapes"][shape_id] = record
         write_json(layout.manifest, manifest)
     return manifest
+
+
+def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
+    """A one-shape auto-decoder holding the code (and local MLP) that training learned for ``shape_id``."""
+    from model.network import AutoDecoder, new_codes
+
+    index = trained_ids.index(shape_id)
+    learned = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
+    state = {name: value[index:index + 1].clone() for name, value in model.codes.state_dict().items()}
+    learned.codes.load_state_dict(state)
+    return learned.eval()
 
 
 def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:

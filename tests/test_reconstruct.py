@@ -66,13 +66,14 @@ def test_reconstruct_and_evaluate_a_split(trained, capsys):
     assert main(["reconstruct", str(experiment), *FAST]) == 0  # resumes: nothing to redo
     assert layout.mesh(samples.shape_ids[0]).stat().st_mtime_ns == stamp
 
-    assert main(["evaluate", str(experiment), "--split", "train"]) == 0
+    assert main(["evaluate", str(experiment), "--split", "train", "--no-images"]) == 0
     report = json.loads((experiment / "eval" / "metrics.json").read_text())
     assert report["shapes_ok"] == 4 and set(report["summary"]) == set(METRIC_NAMES)
     assert all(set(values) == {"mean", "median"} for values in report["summary"].values())
     assert "x1000" in report["conventions"]["chamfer_deepsdf"]
     rows = list(csv.DictReader((experiment / "eval" / "metrics.csv").open()))
     assert len(rows) == 4 and float(rows[0]["chamfer_deepsdf"]) >= 0
+
 
 
 def copy_trained(experiment, destination):

@@ -1,0 +1,159 @@
+"""Milliseconds per 256^2 frame (depth and normals) and SDF evaluations per pixel, per evaluator.
+
+For each experiment given (e.g. a CPU-size and a paper-size DeepSDF), on the
+first training shape, over --frames views of the turntable rig, in one run:
+- the plain torch baseline: a wavefront sphere tracer written in torch alone
+  (rays clipped to the unit sphere, step = f, hit at f < 1e-3, 128 steps,
+  active rays compacted, normals by autograd), fp32;
+- sdfrender's tracer with each evaluator (coopvec, torch, torch-bf16), with
+  empty-space skipping; the grid's one-off cost per shape is printed apart
+  and amortized over a 24-frame turntable;
+- Mitsuba's render of the shape's marching-cubes mesh (the GT path).
+Also the largest bf16-vs-fp32 SDF difference near the surface (what the
+tracer's precise band must exceed). Medians over frames.
+
+    python bench/render.py EXP [EXP ...] [--frames 3] [--resolution 256] [--skip-coopvec]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import mitsuba as mi  # noqa: E402
+
+from model.checkpoint import load_trained  # noqa: E402
+from model.field import ShapeField  # noqa: E402
+from model.meshing import extract_mesh  # noqa: E402
+from sdfrender.empty_space import EmptySpaceGrid  # noqa: E402
+from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render_backend import use_backend  # noqa: E402
+from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
+from sdfrender.sdf_evaluators import EVALUATORS, evaluate_numpy, make_evaluator  # noqa: E402
+from sdfrender.sphere_tracer import trace  # noqa: E402
+
+
+def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torch.Tensor,
+                      steps: int = 128, threshold: float = 1e-3, chunk: int = 16384):
+    """Textbook sphere tracing in torch: returns depth, normals (N, 3) and SDF evaluations."""
+    b = (origins * directions).sum(-1)
+    discriminant = b * b - ((origins * origins).sum(-1) - 1.0)
+    root = discriminant.clamp(min=0).sqrt()
+    t = (-b - root).clamp(min=0)
+    far = -b + root
+    active = torch.nonzero((discriminant > 0) & (far > 0)).squeeze(1)
+    hit = torch.zeros(len(origins), dtype=torch.bool)
+    evaluations = 0
+    with torch.no_grad():
+        for _ in range(steps):
+            if len(active) == 0:
+                break
+            points = origins[active] + directions[active] * t[active, None]
+            f = torch.cat([field(points[i:i + chunk]) for i in range(0, len(points), chunk)])
+            evaluations += len(active)
+            converged = f < threshold
+            hit[active[converged]] = True
+            t[active[~converged]] += f[~converged]
+            active = active[~converged & (t[active] < far[active])]
+    index = torch.nonzero(hit).squeeze(1)
+    points = (origins[index] + directions[index] * t[index, None]).requires_grad_(True)
+    values = torch.cat([field(points[i:i + chunk]) for i in range(0, len(points), chunk)]) if len(index) else points.sum(-1)
+    values.sum().backward()
+    normals = torch.zeros_like(origins)
+    normals[index] = torch.nn.functional.normalize(points.grad, dim=-1)
+    depth = torch.where(hit, t, torch.zeros_like(t))
+    return depth, normals, evaluations
+
+
+def median_ms(seconds: list[float]) -> float:
+    return 1000 * float(np.median(seconds))
+
+
+def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) -> None:
+    model, shape_ids, spec = load_trained(experiment)
+    field = ShapeField(model, 0)
+    network = spec.network
+    size = f"{len(network.hidden)}x{max(network.hidden)}, latent {network.latent_size}"
+    print(f"\n{experiment} ({size}), shape {shape_ids[0]}, {frames} frames at {rig.resolution}^2")
+    pixels = rig.resolution**2
+    views = []
+    for frame in range(frames):
+        sensor_dict = rig.sensor_dict(frame * rig.frames // frames)
+        origins, directions = pixel_centre_rays(mi.load_dict(sensor_dict))
+        views.append((sensor_dict, origins, directions))
+
+    near_surface = np.random.default_rng(0).uniform(-1, 1, (200000, 3)).astype(np.float32)
+    fp32 = field.for_inference(torch.float32)
+    values = fp32.evaluate(near_surface)
+    near_surface = near_surface[np.abs(values) < 0.05]
+    bf16 = field.for_inference(torch.bfloat16)
+    with torch.no_grad():
+        error = np.abs(bf16(torch.from_numpy(near_surface)).float().numpy() - fp32.evaluate(near_surface))
+    print(f"bf16 vs fp32 SDF within 0.05 of the surface: max |difference| {error.max():.2e}, p99 {np.percentile(error, 99):.2e}")
+
+    print(f"{'method':<34}{'ms/frame':>10}{'evals/px':>10}{'vs baseline':>13}")
+    seconds, evaluations, hits = [], [], []
+    for _, origins, directions in views:
+        o, d = (torch.from_numpy(np.array(a, np.float32).T.copy()) for a in (origins, directions))
+        start = time.perf_counter()
+        depth, _, count = plain_torch_trace(fp32, o, d)
+        seconds.append(time.perf_counter() - start)
+        evaluations.append(count / pixels)
+        hits.append(int((depth > 0).sum()))
+    baseline = median_ms(seconds)
+    print(f"{'plain torch sphere tracing (fp32)':<34}{baseline:>10.0f}{np.median(evaluations):>10.2f}{1.0:>12.2f}x")
+    print(f"  (pixels hit per frame: {int(np.median(hits))} of {pixels})")
+
+    for name in evaluators:
+        evaluator = make_evaluator(name, field)
+        start = time.perf_counter()
+        grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
+        grid_seconds = time.perf_counter() - start
+        trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, empty_space=grid)  # compile / warm up
+        seconds, evaluations = [], []
+        for _, origins, directions in views:
+            start = time.perf_counter()
+            result = trace(origins, directions, evaluator, (rig.resolution,) * 2, empty_space=grid)
+            seconds.append(time.perf_counter() - start)
+            evaluations.append(result.evaluations / pixels)
+        ms = median_ms(seconds)
+        amortized = ms + 1000 * grid_seconds / 24
+        print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
+        print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
+              f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
+
+    mesh = extract_mesh(fp32.evaluate, 256)
+    shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
+    render_mesh(shape, views[0][0])
+    seconds = []
+    for sensor_dict, _, _ in views:
+        start = time.perf_counter()
+        render_mesh(shape, sensor_dict)
+        seconds.append(time.perf_counter() - start)
+    print(f"{'Mitsuba GT (MC mesh, ' + str(len(mesh.faces)) + ' faces)':<34}{median_ms(seconds):>10.0f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiments", type=Path, nargs="+")
+    parser.add_argument("--frames", type=int, default=3)
+    parser.add_argument("--resolution", type=int, default=256)
+    parser.add_argument("--skip-coopvec", action="store_true", help="leave out the (slow) cooperative-vector evaluator")
+    args = parser.parse_args()
+    use_backend("cpu")
+    rig = load_rig("turntable").with_overrides(resolution=args.resolution)
+    evaluators = [name for name in EVALUATORS if not (args.skip_coopvec and name == "coopvec")]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; Mitsuba {mi.__version__} {mi.variant()}")
+    for experiment in args.experiments:
+        bench_experiment(experiment, rig, args.frames, evaluators)
+
+
+if __name__ == "__main__":
+    main()

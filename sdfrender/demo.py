@@ -1,0 +1,77 @@
+"""``sdfrender demo``: the whole loop on the shipped default model, offline, in a few minutes.
+
+Steps, all into OUT (default ``out/demo``), each resumable:
+1. ``OUT/meshes``: the shipped CC0 meshes (Spot, Bob) and the generated
+   solids (:mod:`sdfrender.generated_shapes`): the shapes of the default model;
+2. ``OUT/data``: ``prepare`` of those meshes (all in split ``train``);
+3. ``OUT/experiment``: a copy of the shipped default (``scenes/default``),
+   or with ``--retrain`` a model trained from scratch by the command that
+   made the shipped one (see README);
+4. ``reconstruct --input learned``: the meshes of the model's own codes;
+5. ``evaluate``: mesh metrics, renders over the ``evaluation`` rig (the
+   turntables: GT, neural and error maps) and image metrics, in
+   ``OUT/experiment/eval/``.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from .rigs import SCENES
+from .shipped_default import SHIPPED_EXPERIMENT
+
+DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
+TRAIN_ARGUMENTS = ["--precision", "bf16"]  # with --spec scenes/default/default.json --data OUT/data
+
+
+def demo_meshes(folder: Path) -> list[Path]:
+    """The default model's shapes as mesh folders (class = folder name)."""
+    from .generated_shapes import write_generated_meshes
+
+    cc0 = folder / "cc0"
+    cc0.mkdir(parents=True, exist_ok=True)
+    for mesh in sorted((SCENES / "meshes" / "cc0").glob("*.obj")):
+        shutil.copy2(mesh, cc0 / mesh.name)
+    write_generated_meshes(folder / "generated")
+    return [cc0, folder / "generated"]
+
+
+def install_shipped(experiment: Path) -> None:
+    """Copy the shipped default's spec and checkpoint into a fresh experiment folder."""
+    for relative in ("spec.json", "checkpoints/latest.pt"):
+        target = experiment / relative
+        if not target.is_file():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(SHIPPED_EXPERIMENT / relative, target)
+
+
+def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
+    from .cli import main
+    from .evaluate import evaluate
+    from .prepare import PrepareConfig, prepare_dataset
+    from .reconstruct import record_dataset, reconstruct
+    from .render import DEFAULT_EVALUATOR
+    from .render_backend import use_backend
+    from .shipped_default import shipped_experiment
+
+    use_backend("auto")
+    out = Path(out)
+    sources = demo_meshes(out / "meshes")
+    data = out / "data"
+    summary = prepare_dataset(PrepareConfig(sources=sources, out=data, test_fraction=0.0),
+                              progress=progress)
+    if summary.failed:
+        raise RuntimeError(f"prepare failed on {summary.failures}")
+    experiment = out / "experiment"
+    if retrain:
+        quiet = [] if progress else ["--quiet"]
+        resume = ["--resume"] if (experiment / "checkpoints" / "latest.pt").is_file() else []
+        main(["train", "--spec", str(DEFAULT_SPEC), "--data", str(data), "--out", str(experiment),
+              *TRAIN_ARGUMENTS, *resume, *quiet])
+    else:
+        shipped_experiment()
+        install_shipped(experiment)
+    record_dataset(experiment, data, "train")
+    reconstruct(experiment, "train", None, "learned", 256, None, progress=progress)
+    return evaluate(experiment, "train", images=True, evaluator=DEFAULT_EVALUATOR, progress=progress)

@@ -1,0 +1,74 @@
+"""Empty-space skipping for sphere tracing: a grid of blocks that provably hold no surface.
+
+A learned SDF is only a distance up to its training clamp (0.1 for DeepSDF),
+so plain sphere tracing crosses empty space in steps of at most 0.1, and
+most of a frame's evaluations go to rays that never come near the shape.
+Once per shape, :func:`model.meshing.surface_blocks` classifies 128^3 blocks
+of [-1, 1]^3 from the SDF at their corners, found coarse to fine as the
+meshing does (corners of 64^3 blocks first, then only near the surface).
+For every empty block the chessboard distance k (in blocks) to the nearest
+block that may hold surface is stored; a point in that block can move
+``(k - 1) * block_size`` in any direction, or to the block's exit along the
+ray, without meeting the surface. Rays advance through empty blocks with
+these grid lookups alone and evaluate the SDF only near the surface.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+
+class EmptySpaceGrid:
+    def __init__(self, may_hold_surface: np.ndarray, evaluations: int):
+        from scipy.ndimage import distance_transform_cdt
+
+        import mitsuba as mi
+
+        self.blocks = may_hold_surface.shape[0]
+        self.size = 2.0 / self.blocks
+        self.evaluations = evaluations
+        self.occupied_fraction = float(may_hold_surface.mean())
+        if may_hold_surface.any():
+            distance = distance_transform_cdt(~may_hold_surface, metric="chessboard")
+        else:
+            distance = np.full(may_hold_surface.shape, 2 * self.blocks)
+        # stored in x-major order to match the block index below
+        self.clearance = mi.Float(np.ascontiguousarray(distance, np.float32).ravel())
+
+    @classmethod
+    def from_sdf(cls, sdf, blocks: int = 128, safety: float = 1.5) -> "EmptySpaceGrid":
+        """``sdf``: (N, 3) float32 numpy points -> (N,) values."""
+        from model.meshing import surface_blocks
+
+        may_hold_surface, _, evaluations = surface_blocks(sdf, blocks, safety, coarse_block=2)
+        return cls(may_hold_surface, evaluations)
+
+    def _block(self, points):
+        import mitsuba as mi
+
+        cell = mi.Vector3i(dr.clip(dr.floor((points + 1.0) / self.size), 0, self.blocks - 1))
+        return cell, mi.UInt32((cell.x * self.blocks + cell.y) * self.blocks + cell.z)
+
+    def advance(self, origins, directions, t, far):
+        """Move each ray's t forward through empty blocks until it is in a block that may hold surface or past far."""
+        import mitsuba as mi
+
+        def blocks_ahead(t):
+            _, index = self._block(origins + directions * t)
+            return dr.gather(mi.Float, self.clearance, index)
+
+        def cond(t):
+            return (blocks_ahead(t) > 0) & (t < far)
+
+        def body(t):
+            points = origins + directions * t
+            cell, index = self._block(points)
+            k = dr.gather(mi.Float, self.clearance, index)
+            low = mi.Vector3f(cell) * self.size - 1.0
+            bound = dr.select(directions > 0, low + self.size, low)
+            exits = dr.select(dr.abs(directions) > 1e-9, (bound - points) / directions, dr.inf)
+            exit_distance = dr.minimum(dr.minimum(exits.x, exits.y), exits.z)
+            return (t + dr.maximum((k - 1.0) * self.size, exit_distance + 1e-5),)
+
+        return dr.while_loop(state=(mi.Float(t),), cond=cond, body=body, max_iterations=4 * self.blocks)[0]

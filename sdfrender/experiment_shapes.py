@@ -1,0 +1,57 @@
+"""Find a shape of an experiment by id: a training shape (its learned code) or a reconstructed one (its fitted code)."""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+
+class ShapeNotFound(LookupError):
+    """An unknown shape id; the message lists near matches."""
+
+
+@dataclass
+class ExperimentShape:
+    shape_id: str
+    field: object            # model.field.ShapeField
+    source: str              # "train" or "reconstructions/<split>"
+    gt_mesh: Path | None     # the dataset's normalized GT mesh, when the dataset is at hand
+
+
+def reconstructed_ids(experiment: Path) -> dict[str, Path]:
+    """Every fitted code below EXP/reconstructions, by shape id."""
+    found = {}
+    for code in sorted(Path(experiment).glob("reconstructions/*/codes/*/*.pt")):
+        found.setdefault(f"{code.parent.name}/{code.stem}", code)
+    return found
+
+
+def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape:
+    """The field of ``shape_id`` (``<class>/<id>``); ``trained`` = load_trained(experiment) if already loaded."""
+    from model.checkpoint import load_trained
+    from model.field import ShapeField
+    from model.network import AutoDecoder, new_codes
+
+    from .reconstruct import ReconstructError, experiment_dataset
+
+    model, shape_ids, spec = trained or load_trained(Path(experiment))
+    reconstructed = reconstructed_ids(experiment)
+    if shape_id in shape_ids:
+        field, source = ShapeField(model, shape_ids.index(shape_id)), "train"
+    elif shape_id in reconstructed:
+        fitted = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
+        fitted.codes.load_state_dict(torch.load(reconstructed[shape_id], map_location="cpu", weights_only=False)["codes"])
+        field, source = ShapeField(fitted, 0), f"reconstructions/{reconstructed[shape_id].parents[2].name}"
+    else:
+        known = sorted(set(shape_ids) | set(reconstructed))
+        near = difflib.get_close_matches(shape_id, known, n=5, cutoff=0.5)
+        hint = f"; did you mean {', '.join(near)}?" if near else f"; it has {len(known)} shapes, e.g. {', '.join(known[:3])}"
+        raise ShapeNotFound(f"{experiment}: no shape {shape_id!r} among its training or reconstructed shapes{hint}")
+    try:
+        mesh = experiment_dataset(Path(experiment), None).mesh(shape_id)
+    except ReconstructError:
+        mesh = None
+    return ExperimentShape(shape_id, field, source, mesh if mesh is not None and mesh.is_file() else None)

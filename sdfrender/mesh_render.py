@@ -1,0 +1,62 @@
+"""Ground truth: Mitsuba 3 renders a triangle mesh's depth and normals through a rig's sensor.
+
+The ``aov`` integrator gives the ray distance from the sensor's ray origin
+(on the near plane; 0 on a miss) and the shading normal in world space.
+Ground-truth meshes are shaded flat (the triangle's own normal): the
+part-soup meshes of ShapeNet-like data have inconsistent winding, where
+averaged vertex normals cancel. Meshes extracted by marching cubes are
+consistently wound and approximate a smooth surface, so they are shaded with
+interpolated vertex normals (``smooth_normals``). Normals are flipped to face
+the camera, as a neural SDF's outward gradient does at every visible hit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .render_images import DepthNormals
+
+
+def mesh_scene(mesh: Path | tuple[np.ndarray, np.ndarray], smooth_normals: bool = False):
+    """A Mitsuba shape from a PLY/OBJ file or (vertices, faces) arrays, shaded flat or smooth."""
+    import mitsuba as mi
+
+    if isinstance(mesh, (str, Path)):
+        kind = Path(mesh).suffix.lower().lstrip(".")
+        if kind not in ("ply", "obj"):
+            raise ValueError(f"{mesh}: Mitsuba renders .ply or .obj meshes")
+        return mi.load_dict({"type": kind, "filename": str(mesh), "face_normals": not smooth_normals})
+    vertices, faces = mesh
+    shape = mi.Mesh("mesh", len(vertices), len(faces), has_vertex_normals=smooth_normals)
+    params = mi.traverse(shape)
+    params["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
+    params.update()
+    if smooth_normals:
+        shape.recompute_vertex_normals()
+    return shape
+
+
+def render_mesh(shape, sensor_dict: dict) -> DepthNormals:
+    """Depth and camera-facing normals of ``shape`` (from :func:`mesh_scene`) through one sensor."""
+    import mitsuba as mi
+
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "aov", "aovs": "dd.y:depth,nn:sh_normal"},
+        "sensor": sensor_dict,
+        "shape": shape,
+    })
+    image = np.array(mi.render(scene, spp=1), dtype=np.float32)
+    depth, normals = image[..., 0], image[..., 1:4]
+    hit = depth > 0
+    sensor = scene.sensors()[0]
+    from .rigs import pixel_centre_rays
+
+    _, directions = pixel_centre_rays(sensor)
+    directions = np.array(directions, dtype=np.float32).T.reshape(normals.shape)
+    facing = np.where(np.sum(normals * directions, axis=-1, keepdims=True) > 0, -1.0, 1.0)
+    normals = np.where(hit[..., None], normals * facing, 0.0).astype(np.float32)
+    return DepthNormals(np.where(hit, depth, 0.0).astype(np.float32), normals)

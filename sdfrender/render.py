@@ -1,0 +1,160 @@
+"""``sdfrender render``: turntables of a neural SDF beside Mitsuba renders of its ground-truth mesh.
+
+For every frame of the rig, in ``OUT/frames/<frame>/``:
+``neural_depth.exr``, ``neural_normal.exr``, ``gt_depth.exr``, ``gt_normal.exr``
+(float32; :mod:`sdfrender.image_files`), PNG previews ``*_depth.png``,
+``*_normal.png``, ``*_shaded.png``, and, when both exist, ``depth_error.png``
+(|depth difference|, full scale 0.02) and ``normal_error.png`` (angle, full
+scale 30 degrees; magenta: a hit in one image only). ``OUT/turntable.gif``
+shows GT, neural and the normal error side by side; ``OUT/render.json``
+records the rig, the evaluator, per-frame timings, SDF evaluations and image
+metrics (:mod:`sdfrender.image_metrics`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .atomic_io import write_json
+from .image_metrics import normal_angles_deg, shape_metrics, view_metrics
+from .render_images import DepthNormals
+from .rigs import Rig
+
+DEPTH_ERROR_SCALE = 0.02
+NORMAL_ERROR_SCALE_DEG = 30.0
+
+
+class RenderError(ValueError):
+    """Nothing or something impossible to render, with a one-line message."""
+
+
+DEFAULT_EVALUATOR = "torch"  # the fastest in bench/render.py on this project's CPU (README, Benchmarks)
+
+
+@dataclass
+class ViewRender:
+    neural: DepthNormals | None
+    gt: DepthNormals | None
+    directions: np.ndarray  # (H, W, 3) ray directions
+    seconds_neural: float
+    seconds_gt: float
+    evaluations: int
+
+
+class ShapeRenderer:
+    """Renders one shape's neural field and/or GT mesh through the cameras of a rig."""
+
+    def __init__(self, rig: Rig, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
+                 smooth_gt: bool = False):
+        from .empty_space import EmptySpaceGrid
+        from .mesh_render import mesh_scene
+        from .sdf_evaluators import evaluate_numpy, make_evaluator
+
+        if field is None and gt_mesh is None:
+            raise RenderError("nothing to render: give a field, a mesh or both")
+        self.rig = rig
+        self.evaluator = make_evaluator(evaluator, field) if field is not None else None
+        self.gt_shape = mesh_scene(gt_mesh, smooth_normals=smooth_gt) if gt_mesh is not None else None
+        self.grid = None
+        self.grid_seconds = 0.0
+        if self.evaluator is not None:
+            start = time.perf_counter()
+            self.grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(self.evaluator, points, precise=False))
+            self.grid_seconds = time.perf_counter() - start
+            if self.grid.occupied_fraction == 0:
+                warnings.warn("the SDF has no surface inside the unit sphere: neural images will be empty", stacklevel=2)
+
+    def view(self, frame: int) -> ViewRender:
+        import mitsuba as mi
+
+        from .mesh_render import render_mesh
+        from .rigs import pixel_centre_rays
+        from .sphere_tracer import trace
+
+        sensor_dict = self.rig.sensor_dict(frame)
+        sensor = mi.load_dict(sensor_dict)
+        origins, directions = pixel_centre_rays(sensor)
+        size = (self.rig.resolution, self.rig.resolution)
+        neural = gt = None
+        evaluations, start = 0, time.perf_counter()
+        if self.evaluator is not None:
+            result = trace(origins, directions, self.evaluator, size, empty_space=self.grid)
+            neural, evaluations = result.image, result.evaluations
+        neural_done = time.perf_counter()
+        if self.gt_shape is not None:
+            gt = render_mesh(self.gt_shape, sensor_dict)
+        directions = np.array(directions, np.float32).T.reshape(*size, 3)
+        return ViewRender(neural, gt, directions, neural_done - start, time.perf_counter() - neural_done, evaluations)
+
+
+def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
+    """Write one frame's EXRs and previews; return its image metrics (empty without both images)."""
+    from .image_files import depth_preview, error_preview, normal_preview, shaded_preview, write_exr, write_png
+
+    near, far = rig.distance - 1.0 - rig.near_clip, rig.distance + 1.0
+    for name, image in (("neural", view.neural), ("gt", view.gt)):
+        if image is None:
+            continue
+        write_exr(folder / f"{name}_depth.exr", {"Z": image.depth})
+        write_exr(folder / f"{name}_normal.exr", {"RGB": image.normals})
+        write_png(folder / f"{name}_depth.png", depth_preview(image.depth, near, far))
+        write_png(folder / f"{name}_normal.png", normal_preview(image.normals, image.hit))
+        write_png(folder / f"{name}_shaded.png", shaded_preview(image.normals, image.hit, view.directions))
+    if view.neural is None or view.gt is None:
+        return {}
+    both, mismatch = view.neural.hit & view.gt.hit, view.neural.hit ^ view.gt.hit
+    write_png(folder / "depth_error.png",
+              error_preview(np.abs(view.neural.depth - view.gt.depth), both, DEPTH_ERROR_SCALE, mismatch))
+    angles = np.zeros(both.shape)
+    angles[both] = normal_angles_deg(view.neural.normals[both], view.gt.normals[both])
+    write_png(folder / "normal_error.png", error_preview(angles, both, NORMAL_ERROR_SCALE_DEG, mismatch))
+    return view_metrics(view.neural, view.gt)
+
+
+def turntable_frame(view: ViewRender, folder: Path) -> np.ndarray:
+    """GT | neural | normal error, side by side, from the PNGs just written."""
+    import imageio.v3 as iio
+
+    names = [name for name in ("gt_shaded", "neural_shaded", "normal_error") if (folder / f"{name}.png").is_file()]
+    return np.concatenate([iio.imread(folder / f"{name}.png")[..., :3] for name in names], axis=1)
+
+
+def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
+                     label: str = "", smooth_gt: bool = False, progress: bool = True) -> dict:
+    """Render every frame of ``rig`` into ``out``; return (and write) ``render.json``."""
+    from tqdm import tqdm
+
+    from .image_files import write_gif
+
+    renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt)
+    frames, gif = [], []
+    for frame in tqdm(range(rig.frames), desc=f"render {label}".strip(), unit="frame", disable=not progress, file=sys.stderr):
+        view = renderer.view(frame)
+        folder = out / "frames" / f"{frame:03d}"
+        metrics = write_view(folder, view, rig)
+        gif.append(turntable_frame(view, folder))
+        frames.append({"frame": frame, "camera_origin": list(rig.origin(frame)),
+                       "seconds_neural": round(view.seconds_neural, 4), "seconds_gt": round(view.seconds_gt, 4),
+                       "sdf_evaluations": view.evaluations,
+                       "neural_pixels_hit": int(view.neural.hit.sum()) if view.neural is not None else None,
+                       "gt_pixels_hit": int(view.gt.hit.sum()) if view.gt is not None else None, **metrics})
+    write_gif(out / "turntable.gif", gif)
+    if field is not None and not any(record["neural_pixels_hit"] for record in frames):
+        warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
+    scored = [record for record in frames if "silhouette_iou" in record]
+    report = {
+        "shape": label, "rig": rig.to_dict(), "evaluator": evaluator if field is not None else None,
+        "gt_mesh": str(gt_mesh) if gt_mesh is not None else None,
+        "empty_space_grid": {"seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
+                             "occupied_fraction": renderer.grid.occupied_fraction} if renderer.grid else None,
+        "image_metrics": shape_metrics(scored) if scored else None,
+        "frames": frames,
+    }
+    write_json(out / "render.json", report)
+    return report

@@ -1,0 +1,109 @@
+"""Pluggable SDF evaluators for the sphere tracer: f(points) inside Dr.Jit, differentiable for normals.
+
+Every evaluator is called as ``evaluator(points, precise)`` with a Dr.Jit
+``Vector3f`` and returns a ``Float``; with gradients enabled on the points,
+``dr.backward`` through the result gives the SDF gradient. ``precise=False``
+is the marching evaluation, which may be cheaper (bf16); the tracer refines
+hits and computes normals with ``precise=True``.
+
+- ``coopvec``: the network ported to Dr.Jit cooperative vectors
+  (:mod:`sdfrender.coopvec_network`), no torch at render time.
+- ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
+  loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
+- ``torch-bf16``: the same, marching under bf16 autocast (AMX on this CPU),
+  with fp32 refinement and normals.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+import torch
+
+EVALUATORS = ("coopvec", "torch", "torch-bf16")
+
+
+class AnalyticSphere:
+    """The exact SDF of a sphere, for testing the tracer against Mitsuba's own sphere."""
+
+    name = "analytic-sphere"
+    march_is_precise = True
+
+    def __init__(self, radius: float = 0.5, centre=(0.0, 0.0, 0.0)):
+        self.radius, self.centre = radius, centre
+
+    def __call__(self, points, precise: bool = True):
+        import mitsuba as mi
+
+        return dr.norm(points - mi.Vector3f(*self.centre)) - self.radius
+
+
+class TorchEvaluator:
+    """A :class:`model.field.ShapeField` evaluated by torch in chunks; marching in fp32 or bf16.
+
+    It evaluates inference copies of the field (weight norm folded; a bf16
+    copy for marching), so no weight is recomputed or cast per call, in
+    chunks of 4096 points (larger activations cost page faults here)."""
+
+    def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096):
+        self.chunk = chunk
+        self.precise_field = field.for_inference(torch.float32)
+        self.march_bf16 = march_precision == "bf16"
+        self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
+        self.march_is_precise = not self.march_bf16
+        self.name = "torch-bf16" if self.march_bf16 else "torch"
+        self._differentiable = dr.wrap(source="drjit", target="torch")(self._sdf_with_graph)
+
+    def _sdf(self, field, points: torch.Tensor) -> torch.Tensor:
+        parts = [field(points[start:start + self.chunk]).float() for start in range(0, points.shape[0], self.chunk)]
+        return torch.cat(parts) if parts else points.new_zeros(0)
+
+    def _sdf_with_graph(self, points: torch.Tensor) -> torch.Tensor:
+        return self._sdf(self.precise_field, points.T)
+
+    def __call__(self, points, precise: bool = True):
+        import mitsuba as mi
+
+        if dr.grad_enabled(points):
+            return mi.Float(self._differentiable(points).array)
+        dr.eval(points)
+        with torch.no_grad():
+            values = self._sdf(self.precise_field if precise else self.march_field, points.torch().T.contiguous())
+        return mi.Float(values)
+
+
+class CoopVecEvaluator:
+    """The network in Dr.Jit cooperative vectors: an inference-layout copy for marching and
+    refinement, a training-layout copy for the reverse-mode normal pass."""
+
+    name = "coopvec"
+    march_is_precise = True
+
+    def __init__(self, field):
+        from .coopvec_network import CoopVecNetwork
+
+        tensors = field.export()
+        self._inference = CoopVecNetwork(tensors, field.spec, layout="inference")
+        self._training = CoopVecNetwork(tensors, field.spec, layout="training")
+
+    def __call__(self, points, precise: bool = True):
+        network = self._training if dr.grad_enabled(points) else self._inference
+        return network(points)
+
+
+def make_evaluator(name: str, field):
+    if name == "coopvec":
+        return CoopVecEvaluator(field)
+    if name == "torch":
+        return TorchEvaluator(field)
+    if name == "torch-bf16":
+        return TorchEvaluator(field, march_precision="bf16")
+    raise ValueError(f"unknown evaluator {name!r} (choose from {', '.join(EVALUATORS)})")
+
+
+def evaluate_numpy(evaluator, points: np.ndarray, precise: bool = True) -> np.ndarray:
+    """An evaluator on an (N, 3) numpy array."""
+    import mitsuba as mi
+
+    values = evaluator(mi.Vector3f(*np.ascontiguousarray(points.T, np.float32)), precise)
+    return np.array(values, dtype=np.float32)

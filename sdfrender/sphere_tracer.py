@@ -1,0 +1,173 @@
+"""Sphere tracing of a learned SDF in Dr.Jit: one tracer, pluggable evaluators.
+
+Per ray (a wavefront loop: each step evaluates only the rays still marching,
+compacted with ``dr.compress``):
+
+1. clip the ray to the unit sphere, where every normalized shape lies;
+2. march ``t += max(w * step_factor * min(f, max_step), min_step)``. A
+   learned SDF is only trained to be a distance up to its clamp (DeepSDF's
+   delta = 0.1) and can overestimate beyond it, so steps never exceed
+   ``max_step``; ``step_factor < 1`` absorbs small overestimates near the
+   surface, and the minimum step (about half a pixel's footprint at the
+   rigs' distance) makes the ray cross the surface instead of creeping
+   towards it. Steps are over-relaxed (w = ``over_relaxation``, Keinert et
+   al. 2014, "Enhanced Sphere Tracing"): where the unbounding spheres of two
+   samples do not overlap, the ray steps back and goes on with w = 1, so
+   rays grazing a surface need far fewer steps. With an empty-space grid,
+   rays skip the blocks that hold no surface without evaluating the SDF;
+3. a hit is a sign change: the last two samples bracket the surface. A ray
+   that leaves the sphere is a miss, and so is one still marching after
+   ``max_steps`` (counted as unconverged). Grazing rays that pass close to
+   the surface without crossing it stay misses, so silhouettes are exact up
+   to features thinner than ``min_step``;
+4. refine hits with precise evaluations of the Illinois variant of false
+   position inside the bracket, until |f| < ``refine_tolerance`` (at most
+   ``refine_steps``; usually one);
+5. one reverse-mode AD pass at the refined hits gives the normals (the
+   normalized gradient) and a last Newton correction of the depth from the
+   same evaluation.
+
+Depth is the ray distance from the ray origin (Mitsuba's near plane), as in
+Mitsuba's ``aov`` depth, so images line up with the ground truth. With an
+evaluator whose marching is imprecise (bf16), every marching value below
+``precise_band`` is evaluated again precisely, so hits, refinement and
+normals are decided in fp32 and only the steps far from the surface are cheap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import numpy as np
+
+from .render_images import DepthNormals
+
+
+@dataclass(frozen=True)
+class TraceSettings:
+    max_steps: int = 128
+    step_factor: float = 0.9
+    max_step: float = 0.1
+    min_step: float = 4e-3
+    over_relaxation: float = 1.6
+    refine_steps: int = 4
+    refine_tolerance: float = 2e-4  # refinement stops where |f| is below this; a Newton step finishes
+    precise_band: float = 5e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
+    # bf16 autocast errs by at most ~4e-3 on the trained DeepSDFs measured (bench/render.py prints it)
+
+
+@dataclass
+class TraceResult:
+    image: DepthNormals
+    evaluations: int           # point evaluations of the SDF (marching and refinement)
+    gradient_evaluations: int  # points of the reverse-mode normal pass
+    unconverged: int           # rays still marching after max_steps (drawn as misses)
+
+    @property
+    def evaluations_per_pixel(self) -> float:
+        return self.evaluations / self.image.depth.size
+
+
+def trace(origins, directions, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
+          empty_space=None) -> TraceResult:
+    """Trace rays (Dr.Jit Vector3f, row-major pixels) through ``evaluator``; return images of (height, width).
+
+    ``empty_space``: an optional :class:`~sdfrender.empty_space.EmptySpaceGrid` of the same shape."""
+    import mitsuba as mi
+
+    Float = mi.Float
+    count = dr.width(origins)
+    # 1. clip to the unit sphere: |o + t d| = 1 with |d| = 1
+    b = dr.dot(origins, directions)
+    discriminant = b * b - (dr.squared_norm(origins) - 1.0)
+    root = dr.safe_sqrt(discriminant)
+    near, far = dr.maximum(-b - root, 0.0), -b + root
+    ray = dr.compress((discriminant > 0) & (far > 0))
+    t, far = dr.gather(Float, near, ray), dr.gather(Float, far, ray)
+    t_before, f_before = Float(t), dr.full(Float, dr.inf, dr.width(ray))
+    relax = dr.full(Float, settings.over_relaxation, dr.width(ray))
+
+    hit = dr.zeros(mi.Bool, count)
+    hit_t, hit_f, hit_t_before, hit_f_before = (dr.zeros(Float, count) for _ in range(4))
+    evaluations = 0
+    for _ in range(settings.max_steps):  # 2.-3. march the still active rays
+        if dr.width(ray) == 0:
+            break
+        o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
+        if empty_space is not None:
+            advanced = empty_space.advance(o, d, t, far)
+            f_before = dr.select(advanced > t, dr.inf, f_before)  # the last sample is not adjacent any more
+            t = advanced
+            live = dr.compress(t < far)
+            if dr.width(live) < dr.width(ray):
+                ray, far, t, t_before, f_before, relax, o, d = (
+                    dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, o, d))
+            if dr.width(ray) == 0:
+                break
+        points = o + d * t
+        f = evaluator(points, False)
+        evaluations += dr.width(ray)
+        if not evaluator.march_is_precise:  # near the surface the march's own precision decides nothing
+            near = dr.compress(f < settings.precise_band)
+            if dr.width(near):
+                dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
+                evaluations += dr.width(near)
+        # an over-relaxed step is only safe if the spheres of the two samples overlap; else step back
+        failed = (relax > 1) & dr.isfinite(f_before) & (f + f_before < t - t_before)
+        crossed = ~failed & (f < 0)
+        for target, value in ((hit_t, t), (hit_f, f), (hit_t_before, t_before), (hit_f_before, f_before)):
+            dr.scatter(target, value, ray, crossed)
+        dr.scatter(hit, True, ray, crossed)
+        relax = dr.select(failed, 1.0, relax)
+        base_t, base_f = dr.select(failed, t_before, t), dr.select(failed, f_before, f)
+        step = dr.maximum(relax * settings.step_factor * dr.minimum(base_f, settings.max_step), settings.min_step)
+        keep = dr.compress(~crossed & (t < far))
+        ray, far, t_before, f_before, relax = (dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax))
+        t = dr.minimum(t_before + dr.gather(Float, step, keep), far)
+        dr.eval(ray, far, t, t_before, f_before, relax, hit, hit_t, hit_f, hit_t_before, hit_f_before)
+    unconverged = dr.width(ray)
+
+    # 4. refine the hits inside their brackets [t0 (f0 >= 0), t1 (f1 < 0)]
+    ray = dr.compress(hit)
+    width, height = resolution
+    depth, normals = np.zeros(count, np.float32), np.zeros((count, 3), np.float32)
+    if dr.width(ray) == 0:
+        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations, 0, int(unconverged))
+    o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
+    t1, f1, t0, f0 = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before))
+    f0 = dr.select(dr.isfinite(f0), f0, -f1)  # a ray that starts inside: no sample before it
+    active = dr.arange(mi.UInt32, dr.width(ray))
+    for _ in range(settings.refine_steps):  # only rays not yet converged are evaluated again
+        if dr.width(active) == 0:
+            break
+        a0, b0, a1, b1 = (dr.gather(Float, value, active) for value in (t0, f0, t1, f1))
+        t_new = dr.clip(a1 - b1 * (a1 - a0) / (b1 - b0), dr.minimum(a0, a1), dr.maximum(a0, a1))
+        f_new = evaluator(dr.gather(mi.Vector3f, o, active) + dr.gather(mi.Vector3f, d, active) * t_new, True)
+        evaluations += dr.width(active)
+        inside = f_new < 0
+        # Illinois: halve the value of the end that stays, so both ends move
+        dr.scatter(f0, dr.select(inside, b0 * 0.5, f_new), active)
+        dr.scatter(t0, dr.select(inside, a0, t_new), active)
+        dr.scatter(f1, dr.select(inside, f_new, b1 * 0.5), active)
+        dr.scatter(t1, dr.select(inside, t_new, a1), active)
+        active = dr.gather(mi.UInt32, active, dr.compress(dr.abs(f_new) > settings.refine_tolerance))
+        dr.eval(t0, f0, t1, f1, active)
+    t_estimate = dr.clip(t1 - f1 * (t1 - t0) / (f1 - f0), dr.minimum(t0, t1), dr.maximum(t0, t1))
+    t_estimate = dr.select(dr.isfinite(t_estimate), t_estimate, t1)
+    bracket = dr.abs(t1 - t0)
+
+    # 5. normals and a last Newton step from one reverse-mode pass
+    points = o + d * t_estimate
+    dr.enable_grad(points)
+    f = evaluator(points, True)
+    dr.backward(f)
+    gradient = dr.grad(points)
+    slope = dr.dot(gradient, d)
+    correction = dr.select(slope < -1e-3, -dr.detach(f) / slope, 0.0)
+    t_final = t_estimate + dr.clip(correction, -bracket, bracket)
+    index = np.array(ray)
+    depth[index] = np.array(t_final)
+    normals[index] = np.array(dr.normalize(gradient)).T
+    image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
+    return TraceResult(image, evaluations, int(dr.width(ray)), int(unconverged))

@@ -1,0 +1,184 @@
+"""The Dr.Jit sphere tracer against Mitsuba, the evaluators against each other, rigs and image metrics."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+mi = pytest.importorskip("mitsuba")
+
+from model.field import ShapeField  # noqa: E402
+from model.network import AutoDecoder  # noqa: E402
+from model.spec import NetworkSpec, resolve_spec  # noqa: E402
+from sdfrender.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.render_backend import use_backend  # noqa: E402
+from sdfrender.render_images import DepthNormals  # noqa: E402
+from sdfrender.rigs import Rig, RigError, load_rig, pixel_centre_rays  # noqa: E402
+
+CENTRE, RADIUS = (0.1, 0.05, -0.1), 0.5
+
+
+@pytest.fixture(scope="module", autouse=True)
+def backend():
+    use_backend("cpu")
+
+
+def mitsuba_sphere(rig: Rig, frame: int) -> DepthNormals:
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": "dd.y:depth,ng:geo_normal"},
+                          "sensor": rig.sensor_dict(frame), "sphere": {"type": "sphere", "radius": RADIUS, "center": list(CENTRE)}})
+    image = np.array(mi.render(scene, spp=1))
+    return DepthNormals(image[..., 0], image[..., 1:4])
+
+
+def trace_view(evaluator, rig: Rig, frame: int, empty_space=None):
+    from sdfrender.sphere_tracer import trace
+
+    origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
+    return trace(origins, directions, evaluator, (rig.resolution, rig.resolution), empty_space=empty_space)
+
+
+@pytest.mark.parametrize("frame", [0, 5])
+def test_traced_analytic_sphere_matches_mitsuba_sphere(frame):
+    from sdfrender.sdf_evaluators import AnalyticSphere
+
+    rig = load_rig("turntable")
+    truth = mitsuba_sphere(rig, frame)
+    result = trace_view(AnalyticSphere(RADIUS, CENTRE), rig, frame)
+    image = result.image
+    assert truth.hit.sum() > 5000
+    assert (image.hit != truth.hit).sum() == 0
+    both = image.hit & truth.hit
+    assert np.sqrt(np.mean((image.depth[both] - truth.depth[both]) ** 2)) < 1e-4
+    assert normal_angles_deg(image.normals[both], truth.normals[both]).mean() < 0.01
+    assert result.unconverged == 0
+
+
+def test_empty_space_grid_changes_nothing_but_the_cost():
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    sphere = AnalyticSphere(RADIUS, CENTRE)
+    plain = trace_view(sphere, rig, 2)
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sphere, points))
+    skipping = trace_view(sphere, rig, 2, grid)
+    assert (plain.image.hit == skipping.image.hit).all()
+    assert np.abs(plain.image.depth - skipping.image.depth).max() < 1e-4
+    assert skipping.evaluations < 0.5 * plain.evaluations
+
+
+def small_spec(**network) -> NetworkSpec:
+    base = dict(latent_size=16, hidden=(48, 48, 48, 48), latent_in=(2,), dropout=0.0, attention_tokens=4,
+                attention_width=16, attention_heads=2, local_hidden=8)
+    return NetworkSpec(**{**base, **network})
+
+
+VARIANTS = {
+    "deepsdf": {},
+    "attention-self": {"attention": "self"},
+    "attention-cross-coords": {"attention": "cross_coords"},
+    "attention-cross-latent": {"attention": "cross_latent"},
+    "attention-single-token": {"attention": "single_token"},
+    "attention-self-pe": {"attention": "self", "positional_frequencies": 3},
+    "local-attention-self-pe": {"attention": "self", "positional_frequencies": 3, "local_codes": True},
+    "local-pe": {"positional_frequencies": 3, "local_codes": True},
+}
+
+
+def random_field(network: NetworkSpec, seed: int = 0) -> ShapeField:
+    torch.manual_seed(seed)
+    training = resolve_spec("deepsdf-cpu").training
+    model = AutoDecoder.build(network, training, 3)
+    with torch.no_grad():  # move every parameter off its initial value (zero last layers, zero embeddings)
+        for parameter in model.parameters():
+            parameter.add_(torch.randn_like(parameter) * 0.05)
+    return ShapeField(model, 1)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_coopvec_network_equals_the_torch_module_and_its_gradient(variant):
+    import drjit as dr
+
+    from sdfrender.sdf_evaluators import CoopVecEvaluator
+
+    field = random_field(small_spec(**VARIANTS[variant]))
+    points = np.random.default_rng(1).uniform(-1, 1, (2000, 3)).astype(np.float32)
+    torch_points = torch.from_numpy(points).requires_grad_(True)
+    expected = field(torch_points)
+    expected.sum().backward()
+    drjit_points = mi.Vector3f(*points.T)
+    dr.enable_grad(drjit_points)
+    values = CoopVecEvaluator(field)(drjit_points)
+    dr.backward(values)
+    assert np.abs(np.array(values) - expected.detach().numpy()).max() < 1e-6
+    assert np.abs(np.array(dr.grad(drjit_points)).T - torch_points.grad.numpy()).max() < 1e-5
+
+
+def test_coopvec_network_at_cpu_size_equals_torch():
+    from sdfrender.sdf_evaluators import CoopVecEvaluator, evaluate_numpy
+
+    field = random_field(resolve_spec("deepsdf-cpu").network)
+    points = np.random.default_rng(2).uniform(-1, 1, (3000, 3)).astype(np.float32)
+    assert np.abs(evaluate_numpy(CoopVecEvaluator(field), points) - field.evaluate(points)).max() < 1e-5
+
+
+def test_a_field_that_is_never_hit_gives_empty_images_and_a_warning(tmp_path):
+    from sdfrender.render import render_turntable
+
+    field = random_field(small_spec())
+    with torch.no_grad():
+        field.model.network.decoder.layers[-1].bias.fill_(3.0)  # tanh(...) > 0 everywhere: no surface
+    rig = replace(load_rig("turntable"), frames=2, resolution=32)
+    with pytest.warns(UserWarning, match="no surface"):
+        report = render_turntable(rig, tmp_path, field, None, "torch", progress=False)
+    assert all(frame["neural_pixels_hit"] == 0 for frame in report["frames"])
+    assert (tmp_path / "frames" / "001" / "neural_depth.exr").is_file()
+
+
+def test_rig_values_are_checked(tmp_path):
+    with pytest.raises(RigError, match="resolution"):
+        load_rig("turntable").with_overrides(resolution=3)
+    with pytest.raises(RigError, match="frames"):
+        load_rig("turntable").with_overrides(frames=0)
+    with pytest.raises(RigError, match="shipped: evaluation, turntable"):
+        load_rig("orbit")
+    bad = tmp_path / "rig.json"
+    bad.write_text(json.dumps({"frames": 4, "elevation_deg": 20, "distance": 0.5, "fov_deg": 40, "resolution": 64}))
+    with pytest.raises(RigError, match="distance must exceed"):
+        load_rig(str(bad))
+    bad.write_text(json.dumps({"frames": 4, "elevation": 20}))
+    with pytest.raises(RigError, match="unknown rig keys"):
+        load_rig(str(bad))
+
+
+def test_rig_cameras_circle_the_origin_at_the_given_elevations():
+    rig = load_rig("evaluation")
+    origins = np.array([rig.origin(frame) for frame in range(rig.frames)])
+    assert np.allclose(np.linalg.norm(origins, axis=1), rig.distance)
+    elevations = np.degrees(np.arcsin(origins[:, 1] / rig.distance))
+    assert np.allclose(elevations, [30, -15] * 4)
+
+
+def test_image_metrics_on_known_cases():
+    rng = np.random.default_rng(0)
+    depth = np.where(rng.random((32, 32)) < 0.5, 2.0, 0.0).astype(np.float32)
+    normals = np.zeros((32, 32, 3), np.float32)
+    normals[..., 2] = 1
+    truth = DepthNormals(depth, normals)
+    same = view_metrics(truth, truth)
+    assert same["silhouette_iou"] == 1 and same["depth_rmse"] == 0 and same["normal_angle_mean_deg"] == 0
+    angle = np.radians(10.0)
+    tilted = np.zeros_like(normals)
+    tilted[..., 1], tilted[..., 2] = np.sin(angle), np.cos(angle)
+    shifted = view_metrics(DepthNormals(np.where(depth > 0, depth + 0.01, 0), tilted), truth)
+    assert shifted["depth_abs_mean"] == pytest.approx(0.01, rel=1e-4)
+    assert shifted["normal_angle_mean_deg"] == pytest.approx(10.0, rel=1e-5)
+    assert shifted["normal_within_11.25"] == 1 and shifted["normal_within_30"] == 1
+    half = depth.copy()
+    half[:16] = 0
+    assert view_metrics(DepthNormals(half, normals), truth)["silhouette_iou"] == pytest.approx((half > 0).sum() / (depth > 0).sum())
+    assert normal_angles_deg(np.array([1.0, 0, 0]), np.array([1.0, 1e-6, 0])) == pytest.approx(np.degrees(1e-6), rel=1e-3)

@@ -1,0 +1,58 @@
+"""The tracer on the shipped default model: against Mitsuba's render of the model's own mesh, and across evaluators."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+
+from model.checkpoint import load_trained  # noqa: E402
+from model.field import ShapeField  # noqa: E402
+from model.meshing import extract_mesh  # noqa: E402
+from sdfrender.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render import ShapeRenderer  # noqa: E402
+from sdfrender.render_backend import use_backend  # noqa: E402
+from sdfrender.rigs import load_rig  # noqa: E402
+from sdfrender.sdf_evaluators import EVALUATORS  # noqa: E402
+from sdfrender.shipped_default import shipped_experiment  # noqa: E402
+
+SHAPE, FRAMES = "cc0/spot", (0, 9)
+
+
+@pytest.fixture(scope="module")
+def spot():
+    use_backend("cpu")
+    model, shape_ids, _ = load_trained(shipped_experiment())
+    return ShapeField(model, shape_ids.index(SHAPE))
+
+
+@pytest.fixture(scope="module")
+def renders(spot):
+    """Per evaluator, the traced views."""
+    rig = load_rig("turntable")
+    return {name: [ShapeRenderer(rig, spot, evaluator=name).view(frame).neural for frame in FRAMES] for name in EVALUATORS}
+
+
+def test_traced_network_matches_mitsuba_render_of_its_own_marching_cubes_mesh(spot, renders):
+    mesh = extract_mesh(spot.evaluate, 256)
+    shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
+    rig = load_rig("turntable")
+    for frame, traced in zip(FRAMES, renders["torch"]):
+        metrics = view_metrics(traced, render_mesh(shape, rig.sensor_dict(frame)))
+        assert metrics["silhouette_iou"] >= 0.99, metrics
+        assert metrics["normal_angle_mean_deg"] < 3.0, metrics
+        assert metrics["depth_abs_mean"] < 2e-3, metrics
+
+
+@pytest.mark.parametrize("name", [name for name in EVALUATORS if name != "torch"])
+def test_every_evaluator_gives_the_same_images(renders, name):
+    for reference, image in zip(renders["torch"], renders[name]):
+        assert (reference.hit != image.hit).mean() <= 0.001
+        both = reference.hit & image.hit
+        # depth within 1e-3 on all but 0.1% of the pixels (the issue's tolerance for hit masks): at grazing
+        # angles a sliver thinner than the minimum step can be crossed by one evaluator's samples and not another's
+        depth_error = np.abs(reference.depth[both] - image.depth[both])
+        assert (depth_error > 1e-3).mean() <= 0.001 and depth_error.max() < 5e-3
+        assert np.percentile(normal_angles_deg(reference.normals[both], image.normals[both]), 99) < 0.5
