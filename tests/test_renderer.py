@@ -182,3 +182,19 @@ def test_image_metrics_on_known_cases():
     half[:16] = 0
     assert view_metrics(DepthNormals(half, normals), truth)["silhouette_iou"] == pytest.approx((half > 0).sum() / (depth > 0).sum())
     assert normal_angles_deg(np.array([1.0, 0, 0]), np.array([1.0, 1e-6, 0])) == pytest.approx(np.degrees(1e-6), rel=1e-3)
+
+
+def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknown_shape(tmp_path, capsys, shipped_meshes):
+    from sdfrender.cli import main
+    from sdfrender.image_files import read_exr
+
+    out = tmp_path / "spot"
+    assert main(["render", "--mesh", str(shipped_meshes / "cc0" / "spot.obj"), "--frames", "2", "--resolution", "32",
+                 "--out", str(out), "--quiet"]) == 0
+    depth = read_exr(out / "frames" / "001" / "gt_depth.exr")["Z"]
+    assert depth.shape == (32, 32) and (depth > 0).any()
+    assert (out / "turntable.gif").is_file() and (out / "render.json").is_file()
+    assert main(["render", "--shape", "cc0/spott", "--frames", "1", "--resolution", "16", "--out", str(tmp_path / "x")]) == 2
+    assert "did you mean cc0/spot" in capsys.readouterr().err
+    assert main(["render", "--shape", "cc0/spot", "--resolution", "2", "--out", str(tmp_path / "y")]) == 2
+    assert "resolution must be an integer" in capsys.readouterr().err
