@@ -181,6 +181,8 @@ def slice_command(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from .prepare import PrepareConfig
+    from .render import DEFAULT_EVALUATOR
+    from .sdf_evaluators import EVALUATORS
 
     parser = argparse.ArgumentParser(
         prog="sdfrender",
@@ -253,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--split", default="test", help="(default: test)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
-    evaluator.add_argument("--evaluator", choices=["coopvec", "torch", "torch-bf16"], default="torch",
+    evaluator.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
                            help="SDF evaluator of the tracer, as for render (default: torch)")
     evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
     evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -286,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     renderer.add_argument("--rig", default="turntable", help="shipped rig name (turntable, evaluation) or rig JSON file (default: turntable)")
     renderer.add_argument("--frames", type=int, help="override the rig's frame count")
     renderer.add_argument("--resolution", type=int, help="override the rig's image size in pixels")
-    renderer.add_argument("--evaluator", choices=["coopvec", "torch", "torch-bf16"], default="torch",
+    renderer.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
                           help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
                           "fp32, or torch marching in bf16 with fp32 near the surface (default: torch, the fastest here)")
     renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
