@@ -57,7 +57,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
         truth = read_surface(dataset.surface(shape_id), points, rng)
         shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
     if images:
-        _add_image_metrics(Path(experiment), dataset, shapes, evaluator, rig, progress)
+        _add_image_metrics(layout, dataset, shapes, evaluator, rig, progress)
     scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
     names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
     summary = {name: _summary([entry[name] for entry in scored]) for name in names}
@@ -75,39 +75,38 @@ def _summary(values: list[float]) -> dict[str, float]:
     return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
 
 
-def _add_image_metrics(experiment: Path, dataset, shapes: dict, evaluator: str, rig_name: str, progress: bool) -> None:
-    """Render each reconstructed shape and its GT mesh over the rig; add the per-shape image metrics."""
+def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig_name: str,
+                       progress: bool) -> None:
+    """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image metrics."""
     from model.checkpoint import load_trained
 
-    from .experiment_shapes import load_shape
+    from .experiment_shapes import reconstructed_field
     from .render import render_turntable
     from .render_backend import use_backend
     from .rigs import load_rig
 
     use_backend("auto")
     rig = load_rig(rig_name)
-    trained = load_trained(experiment)
+    trained = load_trained(layout.experiment)
     for shape_id, entry in shapes.items():
         if entry["status"] != "ok":
             continue
-        out = experiment / "eval" / "renders" / shape_id
-        report = _finished_render(out, rig, evaluator, experiment, shape_id)
+        out = layout.experiment / "eval" / "renders" / shape_id
+        code = layout.code(shape_id)
+        report = _finished_render(out, rig, evaluator, code)
         if report is None:
-            shape = load_shape(experiment, shape_id, trained)
-            report = render_turntable(rig, out, shape.field, dataset.mesh(shape_id), evaluator, label=shape_id, progress=progress)
+            report = render_turntable(rig, out, reconstructed_field(trained, code), dataset.mesh(shape_id), evaluator,
+                                      label=shape_id, progress=progress)
         entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
 
 
-def _finished_render(out: Path, rig, evaluator: str, experiment: Path, shape_id: str) -> dict | None:
+def _finished_render(out: Path, rig, evaluator: str, code: Path) -> dict | None:
     """The render report of an earlier run with the same rig and evaluator, newer than the shape's code."""
-    from .experiment_shapes import reconstructed_ids
-
     path = out / "render.json"
     if not path.is_file():
         return None
     report = json.loads(path.read_text())
-    code = reconstructed_ids(experiment).get(shape_id)
-    fresh = code is not None and path.stat().st_mtime >= code.stat().st_mtime
+    fresh = path.stat().st_mtime >= code.stat().st_mtime
     same = report.get("rig") == rig.to_dict() and report.get("evaluator") == evaluator and report.get("image_metrics")
     return report if fresh and same else None
 

@@ -29,22 +29,32 @@ def reconstructed_ids(experiment: Path) -> dict[str, Path]:
     return found
 
 
+def reconstructed_field(trained, code: Path):
+    """The field of a fitted code file (``EXP/reconstructions/<split>/codes/...``) around the trained network."""
+    from model.field import ShapeField
+    from model.network import AutoDecoder, new_codes
+
+    model, _, spec = trained
+    fitted = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
+    fitted.codes.load_state_dict(torch.load(code, map_location="cpu", weights_only=False)["codes"])
+    return ShapeField(fitted, 0)
+
+
 def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape:
     """The field of ``shape_id`` (``<class>/<id>``); ``trained`` = load_trained(experiment) if already loaded."""
     from model.checkpoint import load_trained
     from model.field import ShapeField
-    from model.network import AutoDecoder, new_codes
 
     from .reconstruct import ReconstructError, experiment_dataset
 
-    model, shape_ids, spec = trained or load_trained(Path(experiment))
+    trained = trained or load_trained(Path(experiment))
+    model, shape_ids, _ = trained
     reconstructed = reconstructed_ids(experiment)
     if shape_id in shape_ids:
         field, source = ShapeField(model, shape_ids.index(shape_id)), "train"
     elif shape_id in reconstructed:
-        fitted = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
-        fitted.codes.load_state_dict(torch.load(reconstructed[shape_id], map_location="cpu", weights_only=False)["codes"])
-        field, source = ShapeField(fitted, 0), f"reconstructions/{reconstructed[shape_id].parents[2].name}"
+        field = reconstructed_field(trained, reconstructed[shape_id])
+        source = f"reconstructions/{reconstructed[shape_id].parents[2].name}"
     else:
         known = sorted(set(shape_ids) | set(reconstructed))
         near = difflib.get_close_matches(shape_id, known, n=5, cutoff=0.5)
