@@ -3,7 +3,7 @@ VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test test-slow bench llvm clean
+.PHONY: setup demo test test-slow bench llvm browser clean
 
 setup: llvm $(VENV)/.installed
 
@@ -15,6 +15,14 @@ llvm:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19 >/dev/null; \
 	else echo "Dr.Jit needs libLLVM >= 17: run 'sudo apt-get install libllvm19' (or your system's equivalent)"; exit 1; fi
 
+# The report's browser tests use headless Chromium (Debian's chromium package); without it they skip.
+browser:
+	@if command -v chromium >/dev/null || command -v chromium-browser >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing chromium for the report's browser tests"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	else echo "note: no chromium found; the report's browser tests will skip (apt-get install chromium)"; fi
+
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q -e '.[test,bench]'
@@ -24,7 +32,7 @@ demo: setup
 	$(BIN)/sdfrender doctor
 	$(BIN)/sdfrender demo --out out/demo
 
-test: setup
+test: setup browser
 	$(BIN)/python -m pytest
 
 test-slow: setup

@@ -103,13 +103,13 @@ def _train(spec, samples, experiment, options, process) -> dict:
         {"params": model.network.parameters(), "lr": training.network_lr},
         {"params": model.codes.parameters(), "lr": training.codes_lr},
     ])
-    start_epoch = _restore(experiment, spec, samples, model, optimizer, options.resume)
+    start_epoch, restored_loss = _restore(experiment, spec, samples, model, optimizer, options.resume)
     if process.writes and not options.resume:
         write_spec(experiment, spec)
     wrapped = torch.nn.parallel.DistributedDataParallel(model) if process.world > 1 else model
     logger = _Logger(experiment, process.writes, start_epoch)
     last_epoch = min(training.epochs, options.stop_after_epoch or training.epochs)
-    summary = {"epoch": start_epoch, "loss": float("nan")}
+    summary = {"epoch": start_epoch, "loss": restored_loss}  # a finished run resumed trains no epoch
     last_save = time.monotonic()
     bar = _progress(start_epoch, last_epoch, options.progress and process.writes)
     for epoch in range(start_epoch, last_epoch):
@@ -190,12 +190,13 @@ def _accumulate_gradients(wrapped, batch, index, extra_loss, share, training, pr
     return total
 
 
-def _restore(experiment, spec, samples, model, optimizer, resume) -> int:
+def _restore(experiment, spec, samples, model, optimizer, resume) -> tuple[int, float]:
+    """The epoch to start from and the loss of the checkpoint restored (nan for a fresh run)."""
     has_checkpoint = checkpoint_path(experiment).is_file()
     if not resume:
         if has_checkpoint:
             raise CheckpointError(f"{experiment} already holds a trained checkpoint; pass --resume to continue it or use another --out")
-        return 0
+        return 0, float("nan")
     state = read_checkpoint(experiment)
     check_same_network(state, spec, checkpoint_path(experiment))
     if state["spec"]["training"] != spec.to_dict()["training"]:
@@ -204,7 +205,7 @@ def _restore(experiment, spec, samples, model, optimizer, resume) -> int:
         raise CheckpointError(f"{experiment}: the checkpoint was trained on other shapes than the given split")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
-    return int(state["epoch"])
+    return int(state["epoch"]), float(state["loss"])
 
 
 def _progress(start: int, end: int, enabled: bool):

@@ -85,14 +85,51 @@ def reconstruct_command(args: argparse.Namespace) -> int:
 
 def evaluate_command(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
+    from .reconstruct import ReconstructionLayout
 
+    if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
+        print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
+              "defaults first", file=sys.stderr)
+        data = ["--data", str(args.data)] if args.data else []
+        if main(["reconstruct", str(args.experiment), "--split", args.split, *data,
+                 *(["--quiet"] if args.quiet else [])]) not in (EXIT_OK, EXIT_FAILURES):
+            return EXIT_USAGE
     report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
                       rig=args.rig, progress=not args.quiet)
-    print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {args.experiment / 'eval' / 'metrics.json'}")
+    eval_folder = args.experiment / "eval"
+    print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {eval_folder / 'metrics.json'}, "
+          f"report: {eval_folder / 'report.html'}")
     for name, values in report["summary"].items():
         if values["mean"] is not None:
             print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
     return EXIT_OK
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    from .compare import compare
+
+    compare(args.experiments, args.split, args.out)
+    print((args.out / "compare.md").read_text(), end="")
+    print(f"table and plots in {args.out}: compare.md, compare.csv, compare.html, chamfer.svg")
+    return EXIT_OK
+
+
+def regress_command(args: argparse.Namespace) -> int:
+    from .regress import regress
+
+    result = regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet)
+    for comparison in result.comparisons:
+        if not comparison.passed:
+            print(comparison.summary())
+            if comparison.name in result.pages:
+                print(f"  diff page: {result.pages[comparison.name]}")
+    references = args.experiment / "regress" / "references"
+    if result.stored:
+        print(f"stored references of {len(result.stored)} shapes in {references}")
+    if args.update:
+        return EXIT_OK
+    print(f"{len(result.comparisons) - len(result.changed)} of {len(result.comparisons)} shapes render as their references")
+    return EXIT_FAILURES if result.changed else EXIT_OK
 
 
 def metrics_command(args: argparse.Namespace) -> int:
@@ -168,6 +205,7 @@ def demo_command(args: argparse.Namespace) -> int:
     for name, values in report["summary"].items():
         if values["mean"] is not None:
             print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
+    print(f"open the report: {eval_folder / 'report.html'}")
     return EXIT_OK
 
 
@@ -246,10 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
     fitter.set_defaults(run=reconstruct_command)
 
     evaluator = commands.add_parser(
-        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/metrics.json and metrics.csv",
+        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/metrics.json, metrics.csv, report.html",
         description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
         "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
-        "EXP/eval/renders/ and reused by later runs). Conventions: README, 'Metrics'.",
+        "EXP/eval/renders/ and reused by later runs), written to EXP/eval/metrics.json, metrics.csv and report.html. "
+        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: README, 'Metrics'.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", help="(default: test)")
@@ -260,6 +299,34 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
     evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
     evaluator.set_defaults(run=evaluate_command)
+
+    comparer = commands.add_parser(
+        "compare", help="the ablation table (the AttentionSDF paper's Table 2) of evaluated experiments",
+        description="One row per experiment, named by its spec's variant and ordered as in the paper's Table 2; "
+        "chamfer mean and median, the other mesh metrics and the image metrics from each EXP/eval/metrics.json of "
+        "the split. Writes compare.md, compare.csv, compare.html (with bar plots) and chamfer.svg into --out.",
+    )
+    comparer.add_argument("experiments", type=Path, nargs="+", help="evaluated experiment folders")
+    comparer.add_argument("--split", default="test", help="the split all of them were evaluated on (default: test)")
+    comparer.add_argument("--out", type=Path, default=Path("compare"), help="output folder (default: compare)")
+    comparer.set_defaults(run=compare_command)
+
+    guard = commands.add_parser(
+        "regress", help="visual regression: compare an experiment's renders with its stored references",
+        description="Render the experiment's training shapes over the 'regression' rig and compare depth and normal "
+        "images with the references in EXP/regress/references/ (stored on first use or with --update). Exits 1 "
+        "when a shape changed, with a diff page per changed shape in EXP/regress/changes/<id>/index.html. "
+        "Comparison and tolerances: README, 'Visual regression'.",
+    )
+    guard.add_argument("experiment", type=Path, help="experiment folder made by train")
+    guard.add_argument("--update", action="store_true", help="replace the references with this run's renders "
+                       "(prints what changed)")
+    guard.add_argument("--shapes", nargs="+", metavar="ID", help="training shapes to render (default: all)")
+    guard.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
+                       help=f"SDF evaluator of the tracer (default: {DEFAULT_EVALUATOR})")
+    guard.add_argument("--rig", default="regression", help="shipped rig name or rig JSON (default: regression)")
+    guard.add_argument("--quiet", action="store_true", help="no progress bar")
+    guard.set_defaults(run=regress_command)
 
     scorer = commands.add_parser(
         "metrics",
@@ -326,11 +393,13 @@ def main(argv: list[str] | None = None) -> int:
     from model.spec import SpecError
     from model.training import TrainingError
 
+    from .compare import CompareError
     from .doctor import EnvironmentProblem
+    from .experiment_shapes import ShapeNotFound
     from .mesh_loading import MeshError
     from .prepare import PrepareError
-    from .experiment_shapes import ShapeNotFound
     from .reconstruct import ReconstructError
+    from .regress import RegressError
     from .render import RenderError
     from .rigs import RigError
     from .shipped_default import ShippedModelMissing
@@ -340,8 +409,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args)
     except (
-        CheckpointError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, RenderError, RigError, SampleError,
-        ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,
+        CheckpointError, CompareError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, RegressError,
+        RenderError, RigError, SampleError, ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,
     ) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -19,7 +19,7 @@ import shutil
 from pathlib import Path
 
 from .rigs import SCENES
-from .shipped_default import SHIPPED_EXPERIMENT
+from .shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
 
 DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
 TRAIN_ARGUMENTS = ["--precision", "bf16"]  # with --spec scenes/default/default.json --data OUT/data
@@ -38,8 +38,8 @@ def demo_meshes(folder: Path) -> list[Path]:
 
 
 def install_shipped(experiment: Path) -> None:
-    """Copy the shipped default's spec and checkpoint into a fresh experiment folder."""
-    for relative in ("spec.json", "checkpoints/latest.pt"):
+    """Copy the shipped default's spec, checkpoint and training log into a fresh experiment folder."""
+    for relative in SHIPPED_FILES:
         target = experiment / relative
         if not target.is_file():
             target.parent.mkdir(parents=True, exist_ok=True)

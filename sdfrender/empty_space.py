@@ -18,6 +18,8 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
+MIN_ADVANCE = 1e-5  # unit-sphere units; the least step of the empty-space walk
+
 
 class EmptySpaceGrid:
     def __init__(self, may_hold_surface: np.ndarray, evaluations: int):
@@ -69,6 +71,8 @@ class EmptySpaceGrid:
             bound = dr.select(directions > 0, low + self.size, low)
             exits = dr.select(dr.abs(directions) > 1e-9, (bound - points) / directions, dr.inf)
             exit_distance = dr.minimum(dr.minimum(exits.x, exits.y), exits.z)
-            return (t + dr.maximum((k - 1.0) * self.size, exit_distance + 1e-5),)
+            # at least MIN_ADVANCE: a point that rounding (or the grid's clipping) puts outside its
+            # cell has a negative exit distance, and a zero step would loop forever
+            return (t + dr.maximum(dr.maximum((k - 1.0) * self.size, exit_distance + MIN_ADVANCE), MIN_ADVANCE),)
 
         return dr.while_loop(state=(mi.Float(t),), cond=cond, body=body, max_iterations=4 * self.blocks)[0]

@@ -8,7 +8,8 @@ dataset's GT mesh over the fixed views of the ``evaluation`` rig
 ``EXP/eval/renders/<class>/<id>/``. Writes ``EXP/eval/metrics.json``
 (conventions, summary mean and median per metric over the reconstructed
 shapes, counts, and one entry per shape, failures included) and
-``EXP/eval/metrics.csv`` (one row per shape).
+``EXP/eval/metrics.csv`` (one row per shape) and ``EXP/eval/report.html``
+(:mod:`sdfrender.report`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import numpy as np
 from .atomic_io import atomic_open, write_json
 from .image_metrics import IMAGE_METRIC_NAMES
 from .mesh_metrics import METRIC_NAMES, mesh_metrics
+from .report import write_report
+from .rigs import load_rig
 from .reconstruct import ReconstructError, ReconstructionLayout, experiment_dataset
 from .surface_samples import read_surface
 
@@ -67,6 +70,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     write_json(out / "metrics.json", report)
     with atomic_open(out / "metrics.csv", "w") as handle:
         handle.write(_csv(shapes))
+    write_report(Path(experiment), report, load_rig(rig).frames if images else 0)
     return report
 
 
@@ -83,7 +87,6 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
     from .experiment_shapes import reconstructed_field
     from .render import render_turntable
     from .render_backend import use_backend
-    from .rigs import load_rig
 
     use_backend("auto")
     rig = load_rig(rig_name)

@@ -41,6 +41,24 @@ def mesh_scene(mesh: Path | tuple[np.ndarray, np.ndarray], smooth_normals: bool 
 
 def render_mesh(shape, sensor_dict: dict) -> DepthNormals:
     """Depth and camera-facing normals of ``shape`` (from :func:`mesh_scene`) through one sensor."""
+    return _camera_facing(_aov_image(shape, sensor_dict), sensor_dict)
+
+
+def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_normals: bool = False) -> DepthNormals:
+    """:func:`render_mesh` of a mesh file in another Mitsuba variant (e.g. ``scalar_rgb``, to cross-check
+    the LLVM one); the current variant is restored afterwards."""
+    import mitsuba as mi
+
+    previous = mi.variant()
+    mi.set_variant(variant)
+    try:
+        image = _aov_image(mesh_scene(mesh, smooth_normals), sensor_dict)
+    finally:
+        mi.set_variant(previous)
+    return _camera_facing(image, sensor_dict)
+
+
+def _aov_image(shape, sensor_dict: dict) -> np.ndarray:
     import mitsuba as mi
 
     scene = mi.load_dict({
@@ -49,13 +67,18 @@ def render_mesh(shape, sensor_dict: dict) -> DepthNormals:
         "sensor": sensor_dict,
         "shape": shape,
     })
-    image = np.array(mi.render(scene, spp=1), dtype=np.float32)
-    depth, normals = image[..., 0], image[..., 1:4]
-    hit = depth > 0
-    sensor = scene.sensors()[0]
+    return np.array(mi.render(scene, spp=1), dtype=np.float32)
+
+
+def _camera_facing(image: np.ndarray, sensor_dict: dict) -> DepthNormals:
+    """Depth and normals from an aov image, normals flipped to face the camera (0 on a miss)."""
+    import mitsuba as mi
+
     from .rigs import pixel_centre_rays
 
-    _, directions = pixel_centre_rays(sensor)
+    depth, normals = image[..., 0], image[..., 1:4]
+    hit = depth > 0
+    _, directions = pixel_centre_rays(mi.load_dict(sensor_dict))
     directions = np.array(directions, dtype=np.float32).T.reshape(normals.shape)
     facing = np.where(np.sum(normals * directions, axis=-1, keepdims=True) > 0, -1.0, 1.0)
     normals = np.where(hit[..., None], normals * facing, 0.0).astype(np.float32)

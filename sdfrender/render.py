@@ -50,16 +50,21 @@ class ViewRender:
 class ShapeRenderer:
     """Renders one shape's neural field and/or GT mesh through the cameras of a rig."""
 
-    def __init__(self, rig: Rig, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
+    def __init__(self, rig: Rig, field=None, gt_mesh: Path | None = None, evaluator="torch",
                  smooth_gt: bool = False):
+        """``evaluator``: a name of :data:`~sdfrender.sdf_evaluators.EVALUATORS` for ``field``, or an
+        evaluator object (e.g. :class:`~sdfrender.sdf_evaluators.AnalyticSphere`) in place of a field."""
         from .empty_space import EmptySpaceGrid
         from .mesh_render import mesh_scene
         from .sdf_evaluators import evaluate_numpy, make_evaluator
 
-        if field is None and gt_mesh is None:
+        if field is None and gt_mesh is None and isinstance(evaluator, str):
             raise RenderError("nothing to render: give a field, a mesh or both")
         self.rig = rig
-        self.evaluator = make_evaluator(evaluator, field) if field is not None else None
+        if isinstance(evaluator, str):
+            self.evaluator = make_evaluator(evaluator, field) if field is not None else None
+        else:  # an evaluator object, e.g. an analytic SDF
+            self.evaluator = evaluator
         self.gt_shape = mesh_scene(gt_mesh, smooth_normals=smooth_gt) if gt_mesh is not None else None
         self.grid = None
         self.grid_seconds = 0.0

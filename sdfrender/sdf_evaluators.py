@@ -38,6 +38,22 @@ class AnalyticSphere:
         return dr.norm(points - mi.Vector3f(*self.centre)) - self.radius
 
 
+class AnalyticTorus:
+    """The exact SDF of a torus around the y axis (tube radius ``minor``), for regression tests."""
+
+    name = "analytic-torus"
+    march_is_precise = True
+
+    def __init__(self, major: float = 0.55, minor: float = 0.2):
+        self.major, self.minor = major, minor
+
+    def __call__(self, points, precise: bool = True):
+        import mitsuba as mi
+
+        ring = dr.sqrt(points.x * points.x + points.z * points.z) - self.major
+        return dr.norm(mi.Vector2f(ring, points.y)) - self.minor
+
+
 class TorchEvaluator:
     """A :class:`model.field.ShapeField` evaluated by torch in chunks; marching in fp32 or bf16.
 

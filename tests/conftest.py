@@ -21,3 +21,8 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def shipped_meshes() -> Path:
     return SHIPPED_MESHES
+
+
+def pytest_addoption(parser):
+    parser.addoption("--update-references", action="store_true",
+                     help="regenerate the visual regression references in tests/references/ and print what changed")

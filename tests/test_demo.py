@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -10,6 +11,7 @@ from sdfrender.cli import main
 from sdfrender.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.mesh_metrics import METRIC_NAMES
 from sdfrender.shipped_default import SHIPPED_EXPERIMENT
+from tests.browser import ARTIFACTS, load_in_browser
 
 # Tolerances: renders and meshes are deterministic up to thread scheduling in float sums; a change of the
 # model, tracer, mesher or Mitsuba set-up moves these by far more.
@@ -53,3 +55,14 @@ def test_a_second_demo_run_reuses_everything(demo):
     stamp = render.stat().st_mtime_ns
     assert main(["demo", "--out", str(demo), "--quiet"]) == 0
     assert render.stat().st_mtime_ns == stamp
+
+
+def test_the_demo_report_shows_every_image_in_a_browser(demo):
+    """Headless Chromium loads report.html offline; its load handler counts broken images; a screenshot is kept."""
+    report = demo / "experiment" / "eval" / "report.html"
+    page = load_in_browser(report, ARTIFACTS / "demo_report.png")
+    images = int(re.search(r'data-images="(\d+)"', page).group(1))
+    assert images == 7 * 6, images  # six thumbnails per shape
+    assert 'data-broken-images="0"' in page
+    assert (ARTIFACTS / "demo_report.png").stat().st_size > 10_000
+    assert "chamfer_deepsdf" in page and "training loss" in page and "torch" in page

@@ -12,6 +12,7 @@ import torch
 import trimesh
 
 import model.meshing
+import sdfrender.reconstruct
 from model.checkpoint import load_trained
 from model.fitting import FitSpec, fit_shape, surface_point_samples
 from model.network import SDFNetwork
@@ -112,10 +113,20 @@ def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path,
     assert json.loads((out / "eval" / "metrics.json").read_text())["shapes_failed"] == 1
 
 
+def test_evaluate_runs_reconstruct_with_its_defaults_when_a_split_has_none(trained, monkeypatch, capsys):
+    experiment, _ = trained
+    calls = []
+    monkeypatch.setattr(sdfrender.reconstruct, "reconstruct", lambda *args, **kwargs: calls.append(args) or {"shapes": {}})
+    assert main(["evaluate", str(experiment), "--split", "test", "--quiet"]) == 2
+    (split, data, source, resolution, fit), = [call[1:6] for call in calls]
+    assert (split, data, source, resolution, fit.iterations, fit.samples) == ("test", None, "sdf", 256, 800, 8000)
+    err = capsys.readouterr().err
+    assert "no reconstructions of split 'test' yet; running 'sdfrender reconstruct'" in err
+    assert "no reconstructions of split 'test'; run 'sdfrender reconstruct" in err  # the stand-in wrote none
+
+
 def test_clear_errors_for_missing_pieces(trained, tmp_path, capsys):
     experiment, _ = trained
-    assert main(["evaluate", str(experiment), "--split", "test"]) == 2
-    assert "no reconstructions of split 'test'; run 'sdfrender reconstruct" in capsys.readouterr().err
     assert main(["reconstruct", str(experiment), "--split", "val", "--quiet"]) == 2
     assert "no split 'val'" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--quiet"]) == 2

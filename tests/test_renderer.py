@@ -71,6 +71,32 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
     assert skipping.evaluations < 0.5 * plain.evaluations
 
 
+WALK_OUTSIDE_ITS_CELL = """
+import numpy as np, mitsuba as mi
+from sdfrender.render_backend import use_backend
+use_backend()
+from sdfrender.empty_space import EmptySpaceGrid
+occupied = np.zeros((8, 8, 8), bool)
+occupied[6, 4, 4] = occupied[1, 4, 4] = True  # so the outermost cells beside them have clearance 1
+grid = EmptySpaceGrid(occupied, 0)
+# points beyond the grid's outermost cells, moving outwards: the clipped cell's exit lies behind them
+t = grid.advance(mi.Vector3f([1.5, -1.2], [0.01, 0.01], [0.01, 0.01]), mi.Vector3f([1, -1], [0, 0], [0, 0]),
+                 mi.Float(0, 0), mi.Float(0.01, 0.02))
+print(list(t))
+"""
+
+
+def test_the_empty_space_walk_always_moves_forward():
+    """A point outside its cell once made a zero step, and the Dr.Jit loop never ended."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", WALK_OUTSIDE_ITS_CELL], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    far = [0.01, 0.02]
+    assert all(value >= limit for value, limit in zip(eval(out.stdout), far))
+
+
 def small_spec(**network) -> NetworkSpec:
     base = dict(latent_size=16, hidden=(48, 48, 48, 48), latent_in=(2,), dropout=0.0, attention_tokens=4,
                 attention_width=16, attention_heads=2, local_hidden=8)

@@ -1,0 +1,90 @@
+"""The AttentionSDF ablation (the paper's Table 2) at CPU size: train, reconstruct, evaluate, compare.
+
+Every variant's shipped CPU spec is trained with the same reduced budget
+(``--epochs``, the learning-rate step half-way) on the same training split,
+reconstructs the same held-out split, and is evaluated with mesh and image
+metrics; then ``sdfrender compare`` writes the table. Each stage runs the
+public CLI and is resumable: rerunning the same command skips finished work.
+
+    python bench/ablation.py --data DATA --train-split air30 --test-split air_test8 --out ablation
+
+The defaults (100 epochs, 400 fitting iterations, meshes at 128^3, image
+metrics at 128 px) keep the seven variants within about an hour and a half
+on 2 cores; they are lower than the papers' budgets, so the table compares
+the variants at equal, small budgets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from model.spec import SHIPPED_SPECS
+
+VARIANTS = [
+    "deepsdf-cpu",
+    "attention-self-cpu",
+    "attention-cross-coords-cpu",
+    "attention-cross-latent-cpu",
+    "attention-single-token-cpu",
+    "attention-self-pe-cpu",
+    "local-attention-self-pe-cpu",
+]
+
+
+def sdfrender(*args: str) -> None:
+    command = [sys.executable, "-m", "sdfrender", *args]
+    print("+", " ".join(command[2:]), flush=True)
+    subprocess.run(command, check=True)
+
+
+def reduced_spec(variant: str, epochs: int, out: Path) -> Path:
+    """The shipped spec with the ablation's epoch budget, written once into OUT/specs/."""
+    path = out / "specs" / f"{variant}.json"
+    if not path.is_file():
+        spec = json.loads((SHIPPED_SPECS / f"{variant}.json").read_text())
+        spec["training"].update(epochs=epochs, lr_step_epochs=max(1, epochs // 2),
+                                checkpoint_every=max(1, epochs // 4))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(spec, indent=2) + "\n")
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", required=True, help="dataset folder made by prepare")
+    parser.add_argument("--train-split", default="train")
+    parser.add_argument("--test-split", default="test")
+    parser.add_argument("--out", required=True, help="folder of the experiments and the comparison")
+    parser.add_argument("--epochs", type=int, default=100)
+    parser.add_argument("--iterations", type=int, default=400, help="reconstruction iterations")
+    parser.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
+    parser.add_argument("--precision", default="bf16", choices=["fp32", "bf16"], help="training precision")
+    parser.add_argument("--rig", default=str(Path(__file__).parent / "ablation_rig.json"),
+                        help="views of the image metrics (default: the evaluation rig at 128 px)")
+    parser.add_argument("--variants", nargs="+", default=VARIANTS, choices=VARIANTS)
+    args = parser.parse_args()
+
+    out = Path(args.out)
+    experiments = []
+    for variant in args.variants:
+        experiment = out / variant
+        start = time.perf_counter()
+        spec = reduced_spec(variant, args.epochs, out)
+        resume = ["--resume"] if (experiment / "checkpoints" / "latest.pt").is_file() else []
+        sdfrender("train", "--spec", str(spec), "--data", args.data, "--split", args.train_split,
+                  "--out", str(experiment), "--precision", args.precision, "--quiet", *resume)
+        sdfrender("reconstruct", str(experiment), "--split", args.test_split, "--iterations", str(args.iterations),
+                  "--resolution", str(args.resolution), "--quiet")
+        sdfrender("evaluate", str(experiment), "--split", args.test_split, "--rig", args.rig, "--quiet")
+        print(f"{variant}: {time.perf_counter() - start:.0f} s", flush=True)
+        experiments.append(str(experiment))
+    sdfrender("compare", *experiments, "--split", args.test_split, "--out", str(out / "compare"))
+
+
+if __name__ == "__main__":
+    main()

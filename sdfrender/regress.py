@@ -1,0 +1,118 @@
+"""``sdfrender regress EXP``: guard an experiment's renders against unintended change.
+
+Renders each of the experiment's training shapes (its learned codes) with
+the neural tracer over the ``regression`` rig and compares the depth and
+normal images with references stored in ``EXP/regress/references/<id>/``
+(:mod:`sdfrender.image_regression`, the comparison of the project's own
+suite). The first run, or ``--update``, stores the references; later runs
+exit 1 when any shape changed and write a diff page per changed shape into
+``EXP/regress/changes/<id>/index.html``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from .image_metrics import view_metrics
+from .image_regression import SET_FILE, Comparison, RenderSet, Tolerance, compare_render_sets, load_render_set, \
+    save_render_set, write_diff_page
+
+DEFAULT_RIG = "regression"
+
+
+class RegressError(ValueError):
+    """References that cannot be compared with this run, with what to do."""
+
+
+@dataclass
+class RegressResult:
+    stored: list[str]               # shapes whose references this run wrote
+    comparisons: list[Comparison]   # against the references found (with --update: what the update changed)
+    pages: dict[str, Path]          # diff page of each changed shape (not with --update)
+
+    @property
+    def changed(self) -> list[Comparison]:
+        return [comparison for comparison in self.comparisons if not comparison.passed]
+
+
+def neural_about(rig, evaluator) -> dict:
+    """What a neural render set records about how it was made."""
+    return {"rig": rig.to_dict(), "evaluator": evaluator if isinstance(evaluator, str) else evaluator.name}
+
+
+def render_views(rig, field=None, gt_mesh=None, evaluator="torch") -> tuple[RenderSet | None, RenderSet | None]:
+    """The neural and GT render sets of one shape over ``rig``; with both, the neural views' derived
+    metrics are their image metrics against GT."""
+    from .render import ShapeRenderer
+
+    renderer = ShapeRenderer(rig, field, gt_mesh, evaluator)
+    views = [renderer.view(frame) for frame in range(rig.frames)]
+    about = neural_about(rig, evaluator)
+    neural = gt = None
+    if renderer.evaluator is not None:
+        derived = [view_metrics(view.neural, view.gt) for view in views] if gt_mesh is not None else []
+        neural = RenderSet([view.neural for view in views], about, derived)
+    if gt_mesh is not None:
+        gt = RenderSet([view.gt for view in views], {"rig": rig.to_dict(), "renderer": "mitsuba"})
+    return neural, gt
+
+
+def depth_range(rig) -> tuple[float, float]:
+    """The depth preview range of a rig's views (the unit sphere seen from its distance)."""
+    return rig.distance - 1.0 - rig.near_clip, rig.distance + 1.0
+
+
+def regress(experiment: Path, update: bool = False, shapes: list[str] | None = None, evaluator: str = "torch",
+            rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
+    from tqdm import tqdm
+
+    from model.checkpoint import load_trained
+    from model.field import ShapeField
+
+    from .experiment_shapes import ShapeNotFound
+    from .render_backend import use_backend
+    from .rigs import load_rig
+
+    use_backend("auto")
+    experiment = Path(experiment)
+    rig = load_rig(rig_name)
+    model, shape_ids, _ = load_trained(experiment)
+    unknown = sorted(set(shapes or []) - set(shape_ids))
+    if unknown:
+        raise ShapeNotFound(f"{experiment}: no training shape {unknown[0]!r} (regress renders training shapes)")
+    root = experiment / "regress"
+    stored, comparisons, pages = [], [], {}
+    selected = shapes or shape_ids
+    if not update:
+        _check_references_fit(root, selected, neural_about(rig, evaluator))
+    for shape_id in tqdm(selected, desc="regress", unit="shape", disable=not progress, file=sys.stderr):
+        result, _ = render_views(rig, ShapeField(model, shape_ids.index(shape_id)), None, evaluator)
+        reference_folder = root / "references" / shape_id
+        if update or not reference_folder.is_dir():
+            if reference_folder.is_dir():
+                comparisons.append(compare_render_sets(shape_id, load_render_set(reference_folder), result, tolerance))
+            save_render_set(reference_folder, result)
+            stored.append(shape_id)
+            continue
+        reference = load_render_set(reference_folder)
+        comparison = compare_render_sets(shape_id, reference, result, tolerance)
+        comparisons.append(comparison)
+        change_folder = root / "changes" / shape_id
+        if comparison.passed:
+            shutil.rmtree(change_folder, ignore_errors=True)
+        else:
+            pages[shape_id] = write_diff_page(change_folder, reference, result, comparison, *depth_range(rig))
+    return RegressResult(stored, comparisons, pages)
+
+
+def _check_references_fit(root: Path, shape_ids: list[str], about: dict) -> None:
+    """Refuse, before rendering anything, references made with another rig or evaluator."""
+    for shape_id in shape_ids:
+        record = root / "references" / shape_id / SET_FILE
+        if record.is_file() and json.loads(record.read_text())["about"] != about:
+            raise RegressError(f"{record.parent}: references made with {json.loads(record.read_text())['about']}, this "
+                               f"run uses {about}; pass the same --evaluator/--rig, or --update to replace them")
