@@ -160,7 +160,7 @@ def _html(rows: list[Row], best: dict, split: str) -> str:
         for row in rows)
     image_charts = "".join(
         bar_chart([row.experiment.name for row in rows], {"mean": [row.values[(name, "mean")] for row in rows]},
-                  f"{name} {METRICS[name].arrow}", METRICS[name].unit.split(",")[0])
+                  f"{name} {METRICS[name].arrow}", METRICS[name].axis_label)
         for name in ("fscore@0.01", "silhouette_iou", "depth_abs_mean", "normal_angle_mean_deg"))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>sdfrender compare</title><style>"
             "body{font-family:system-ui,sans-serif;margin:24px}table{border-collapse:collapse}"

@@ -14,6 +14,11 @@ class MetricInfo:
     higher_is_better: bool
 
     @property
+    def axis_label(self) -> str:
+        """The unit without its qualifiers, for a plot axis."""
+        return self.unit.split(",")[0].replace("0..1", "0 to 1")
+
+    @property
     def arrow(self) -> str:
         return "\u2191" if self.higher_is_better else "\u2193"
 

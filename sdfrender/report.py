@@ -116,7 +116,7 @@ def _plots(experiment: Path, metrics: dict) -> str:
     for name in DISTRIBUTIONS:
         if name in metrics["summary"]:
             charts.append(strip_chart({shape_id: entry.get(name) for shape_id, entry in shapes.items()},
-                                      f"{name} per shape {METRICS[name].arrow}", METRICS[name].unit.split(",")[0]))
+                                      f"{name} per shape {METRICS[name].arrow}", METRICS[name].axis_label))
     return "<h2>Plots</h2><div class=\"plots\">" + "".join(charts) + "</div>" if charts else ""
 
 

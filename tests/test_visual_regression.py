@@ -131,6 +131,7 @@ def test_renders_match_their_references(case, renders, request):
     assert comparison.passed, f"{comparison.summary()}\ndiff page: {page}"
 
 
+@pytest.mark.slow  # several renders; `make test-slow`
 def test_one_thread_renders_what_two_threads_render(renders):
     import drjit as dr
 
@@ -220,6 +221,7 @@ class OnePixelRight(Rig):
         return sensor
 
 
+@pytest.mark.slow  # several renders; `make test-slow`
 def test_mutation_a_camera_moved_by_one_pixel_is_caught(renders):
     shifted = OnePixelRight(**{field.name: getattr(RIG, field.name) for field in dataclasses.fields(RIG)})
     for case in ("default-spot:torch", "gt-spot", "torus"):
@@ -241,6 +243,7 @@ def test_mutation_a_corrupted_reference_region_is_caught(renders, tmp_path):
     assert check("default-spot:torch", renders("default-spot:torch"))[0].passed
 
 
+@pytest.mark.slow  # several renders; `make test-slow`
 def test_sdfrender_regress_stores_compares_and_catches_perturbed_weights(tmp_path, capsys):
     import shutil
 
