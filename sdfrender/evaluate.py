@@ -70,7 +70,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     write_json(out / "metrics.json", report)
     with atomic_open(out / "metrics.csv", "w") as handle:
         handle.write(_csv(shapes))
-    write_report(Path(experiment), report, load_rig(rig).frames if images else 0)
+    write_report(Path(experiment), report)
     return report
 
 

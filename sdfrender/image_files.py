@@ -94,6 +94,18 @@ def shaded_preview(normals: np.ndarray, hit: np.ndarray, view_directions: np.nda
     return _on_background(clay * 255, hit)
 
 
+def error_maps(reference, result, depth_scale: float, angle_scale_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and normal-angle error previews of two :class:`DepthNormals` over pixels hit in both;
+    magenta where only one is hit."""
+    from .image_metrics import normal_angles_deg
+
+    both, mismatch = reference.hit & result.hit, reference.hit ^ result.hit
+    angles = np.zeros(both.shape)
+    angles[both] = normal_angles_deg(reference.normals[both], result.normals[both])
+    return (error_preview(np.abs(reference.depth - result.depth), both, depth_scale, mismatch),
+            error_preview(angles, both, angle_scale_deg, mismatch))
+
+
 def error_preview(error: np.ndarray, valid: np.ndarray, scale: float, mismatch: np.ndarray | None = None) -> np.ndarray:
     """Turbo of error / scale on ``valid`` pixels; magenta where only one image has a hit."""
     image = _on_background(turbo(error / scale), valid)

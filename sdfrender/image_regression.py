@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic_io import write_json
-from .image_files import depth_preview, error_preview, normal_preview, read_exr, write_exr, write_png
+from .image_files import depth_preview, error_maps, normal_preview, read_exr, write_exr, write_png
 from .image_metrics import normal_angles_deg
 from .render_images import DepthNormals
 
@@ -156,15 +156,13 @@ def write_diff_page(folder: Path, reference: RenderSet, result: RenderSet, compa
     for index, (old, new) in enumerate(zip(reference.views, result.views)):
         if old.depth.shape != new.depth.shape:
             break
-        both, mismatch = old.hit & new.hit, old.hit ^ new.hit
-        angles = np.zeros(both.shape)
-        angles[both] = normal_angles_deg(old.normals[both], new.normals[both])
+        depth_difference, normal_difference = error_maps(old, new, AMPLIFY * comparison.tolerance.depth_p99,
+                                                         AMPLIFY * comparison.tolerance.normal_p99_deg)
         images = {
             "reference_depth": depth_preview(old.depth, near, far), "result_depth": depth_preview(new.depth, near, far),
-            "depth_difference": error_preview(np.abs(old.depth - new.depth), both, AMPLIFY * comparison.tolerance.depth_p99,
-                                              mismatch),
+            "depth_difference": depth_difference,
             "reference_normal": normal_preview(old.normals, old.hit), "result_normal": normal_preview(new.normals, new.hit),
-            "normal_difference": error_preview(angles, both, AMPLIFY * comparison.tolerance.normal_p99_deg, mismatch),
+            "normal_difference": normal_difference,
         }
         for image_name, image in images.items():
             write_png(folder / f"{index:03d}_{image_name}.png", image)

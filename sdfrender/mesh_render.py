@@ -41,7 +41,8 @@ def mesh_scene(mesh: Path | tuple[np.ndarray, np.ndarray], smooth_normals: bool 
 
 def render_mesh(shape, sensor_dict: dict) -> DepthNormals:
     """Depth and camera-facing normals of ``shape`` (from :func:`mesh_scene`) through one sensor."""
-    return _camera_facing(_aov_image(shape, sensor_dict), sensor_dict)
+    image, sensor = _aov_image(shape, sensor_dict)
+    return _camera_facing(image, sensor)
 
 
 def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_normals: bool = False) -> DepthNormals:
@@ -52,13 +53,14 @@ def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_n
     previous = mi.variant()
     mi.set_variant(variant)
     try:
-        image = _aov_image(mesh_scene(mesh, smooth_normals), sensor_dict)
+        image, _ = _aov_image(mesh_scene(mesh, smooth_normals), sensor_dict)
     finally:
         mi.set_variant(previous)
-    return _camera_facing(image, sensor_dict)
+    return _camera_facing(image, mi.load_dict(sensor_dict))  # the same sensor in the current variant
 
 
-def _aov_image(shape, sensor_dict: dict) -> np.ndarray:
+def _aov_image(shape, sensor_dict: dict):
+    """The aov integrator's (depth, normal) image and the scene's sensor."""
     import mitsuba as mi
 
     scene = mi.load_dict({
@@ -67,18 +69,16 @@ def _aov_image(shape, sensor_dict: dict) -> np.ndarray:
         "sensor": sensor_dict,
         "shape": shape,
     })
-    return np.array(mi.render(scene, spp=1), dtype=np.float32)
+    return np.array(mi.render(scene, spp=1), dtype=np.float32), scene.sensors()[0]
 
 
-def _camera_facing(image: np.ndarray, sensor_dict: dict) -> DepthNormals:
-    """Depth and normals from an aov image, normals flipped to face the camera (0 on a miss)."""
-    import mitsuba as mi
-
+def _camera_facing(image: np.ndarray, sensor) -> DepthNormals:
+    """Depth and normals from an aov image, normals flipped to face ``sensor``'s camera (0 on a miss)."""
     from .rigs import pixel_centre_rays
 
     depth, normals = image[..., 0], image[..., 1:4]
     hit = depth > 0
-    _, directions = pixel_centre_rays(mi.load_dict(sensor_dict))
+    _, directions = pixel_centre_rays(sensor)
     directions = np.array(directions, dtype=np.float32).T.reshape(normals.shape)
     facing = np.where(np.sum(normals * directions, axis=-1, keepdims=True) > 0, -1.0, 1.0)
     normals = np.where(hit[..., None], normals * facing, 0.0).astype(np.float32)

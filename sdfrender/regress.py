@@ -61,11 +61,6 @@ def render_views(rig, field=None, gt_mesh=None, evaluator="torch") -> tuple[Rend
     return neural, gt
 
 
-def depth_range(rig) -> tuple[float, float]:
-    """The depth preview range of a rig's views (the unit sphere seen from its distance)."""
-    return rig.distance - 1.0 - rig.near_clip, rig.distance + 1.0
-
-
 def regress(experiment: Path, update: bool = False, shapes: list[str] | None = None, evaluator: str = "torch",
             rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
     from tqdm import tqdm
@@ -105,7 +100,7 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
         if comparison.passed:
             shutil.rmtree(change_folder, ignore_errors=True)
         else:
-            pages[shape_id] = write_diff_page(change_folder, reference, result, comparison, *depth_range(rig))
+            pages[shape_id] = write_diff_page(change_folder, reference, result, comparison, *rig.depth_range())
     return RegressResult(stored, comparisons, pages)
 
 
@@ -113,6 +108,7 @@ def _check_references_fit(root: Path, shape_ids: list[str], about: dict) -> None
     """Refuse, before rendering anything, references made with another rig or evaluator."""
     for shape_id in shape_ids:
         record = root / "references" / shape_id / SET_FILE
-        if record.is_file() and json.loads(record.read_text())["about"] != about:
-            raise RegressError(f"{record.parent}: references made with {json.loads(record.read_text())['about']}, this "
-                               f"run uses {about}; pass the same --evaluator/--rig, or --update to replace them")
+        stored = json.loads(record.read_text())["about"] if record.is_file() else about
+        if stored != about:
+            raise RegressError(f"{record.parent}: references made with {stored}, this run uses {about}; "
+                               "pass the same --evaluator/--rig, or --update to replace them")

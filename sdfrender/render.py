@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic_io import write_json
-from .image_metrics import normal_angles_deg, shape_metrics, view_metrics
+from .image_metrics import shape_metrics, view_metrics
 from .render_images import DepthNormals
 from .rigs import Rig
 
@@ -100,9 +100,9 @@ class ShapeRenderer:
 
 def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     """Write one frame's EXRs and previews; return its image metrics (empty without both images)."""
-    from .image_files import depth_preview, error_preview, normal_preview, shaded_preview, write_exr, write_png
+    from .image_files import depth_preview, error_maps, normal_preview, shaded_preview, write_exr, write_png
 
-    near, far = rig.distance - 1.0 - rig.near_clip, rig.distance + 1.0
+    near, far = rig.depth_range()
     for name, image in (("neural", view.neural), ("gt", view.gt)):
         if image is None:
             continue
@@ -113,12 +113,9 @@ def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
         write_png(folder / f"{name}_shaded.png", shaded_preview(image.normals, image.hit, view.directions))
     if view.neural is None or view.gt is None:
         return {}
-    both, mismatch = view.neural.hit & view.gt.hit, view.neural.hit ^ view.gt.hit
-    write_png(folder / "depth_error.png",
-              error_preview(np.abs(view.neural.depth - view.gt.depth), both, DEPTH_ERROR_SCALE, mismatch))
-    angles = np.zeros(both.shape)
-    angles[both] = normal_angles_deg(view.neural.normals[both], view.gt.normals[both])
-    write_png(folder / "normal_error.png", error_preview(angles, both, NORMAL_ERROR_SCALE_DEG, mismatch))
+    depth_error, normal_error = error_maps(view.gt, view.neural, DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG)
+    write_png(folder / "depth_error.png", depth_error)
+    write_png(folder / "normal_error.png", normal_error)
     return view_metrics(view.neural, view.gt)
 
 

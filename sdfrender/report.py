@@ -62,7 +62,7 @@ window.addEventListener('load', function () {
 """
 
 
-def write_report(experiment: Path, metrics: dict, frames: int) -> Path:
+def write_report(experiment: Path, metrics: dict) -> Path:
     """Write ``EXP/eval/report.html`` from ``metrics`` (evaluate's metrics.json document); return its path."""
     experiment = Path(experiment)
     out = experiment / "eval" / "report.html"
@@ -70,7 +70,7 @@ def write_report(experiment: Path, metrics: dict, frames: int) -> Path:
         _header(experiment, metrics),
         _summary_table(metrics),
         _plots(experiment, metrics),
-        _shape_rows(out.parent, metrics, frames),
+        _shape_rows(out.parent, metrics),
         _failures(metrics),
         _conventions(metrics),
         _provenance(experiment),
@@ -131,7 +131,7 @@ def _training_loss(experiment: Path) -> dict[str, tuple[list[float], list[float]
     return {"loss": ([x for x, _ in points], [y for _, y in points])} if points else {}
 
 
-def _shape_rows(eval_folder: Path, metrics: dict, frames: int) -> str:
+def _shape_rows(eval_folder: Path, metrics: dict) -> str:
     shapes = {shape_id: entry for shape_id, entry in metrics["shapes"].items() if entry["status"] == "ok"}
     names = [name for name in ROW_METRICS if name in metrics["summary"]]
     header = "".join(f"<th>{escape(name)} {METRICS[name].arrow}</th>" for name in names)
@@ -145,7 +145,7 @@ def _shape_rows(eval_folder: Path, metrics: dict, frames: int) -> str:
                               f"alt=\"{escape(shape_id)} {label}\"></a>{label}</figure>"
                               for file, label in THUMBNAILS if (eval_folder / view / f"{file}.png").is_file())
             links = (f"<a href=\"{escape(renders)}/turntable.gif\">turntable</a> &middot; "
-                     f"<a href=\"{escape(renders)}/frames/\">{frames} views</a> &middot; "
+                     f"<a href=\"{escape(renders)}/frames/\">all views</a> &middot; "
                      f"<a href=\"{escape(renders)}/render.json\">render.json</a>")
         else:
             figures, links = "<span class=\"note\">no renders (evaluated with --no-images)</span>", ""

@@ -51,6 +51,10 @@ class Rig:
             raise RigError(f"{where}: near_clip must lie in (0, 1), got {self.near_clip}")
         return self
 
+    def depth_range(self) -> tuple[float, float]:
+        """Near and far ray distance of the unit sphere seen from this rig: the depth previews' range."""
+        return self.distance - 1.0 - self.near_clip, self.distance + 1.0
+
     def with_overrides(self, frames: int | None = None, resolution: int | None = None) -> "Rig":
         changes = {key: value for key, value in (("frames", frames), ("resolution", resolution)) if value is not None}
         return replace(self, **changes).validate()

@@ -7,6 +7,7 @@ Each function returns an ``<svg>`` element as a string.
 from __future__ import annotations
 
 import math
+import statistics
 from html import escape
 
 WIDTH, HEIGHT = 560, 280
@@ -110,8 +111,7 @@ def strip_chart(values: dict[str, float], title: str, unit: str) -> str:
         parts.append(f'<circle cx="{axes.px(jitter):.1f}" cy="{axes.py(value):.1f}" r="4" fill="{PALETTE[0]}" '
                      f'fill-opacity="0.7"><title>{escape(label)}: {value:.4g}</title></circle>')
     if finite:
-        median = sorted(finite.values())[len(finite) // 2] if len(finite) % 2 else \
-            0.5 * sum(sorted(finite.values())[len(finite) // 2 - 1:len(finite) // 2 + 1])
+        median = statistics.median(finite.values())
         y = axes.py(median)
         parts.append(f'<line x1="{axes.px(0.1):.1f}" x2="{axes.px(0.9):.1f}" y1="{y:.1f}" y2="{y:.1f}" stroke="{PALETTE[3]}" '
                      f'stroke-width="2"><title>median {median:.4g}</title></line>')

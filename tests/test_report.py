@@ -36,7 +36,7 @@ def fake_evaluation(experiment, with_renders=True):
 
 def test_the_report_tables_plots_failures_and_provenance(tmp_path):
     metrics = fake_evaluation(tmp_path)
-    page = write_report(tmp_path, metrics, frames=8).read_text()
+    page = write_report(tmp_path, metrics).read_text()
     assert page.count("<svg") == 1 + 6  # training loss + six metric distributions
     for text in ("chamfer_deepsdf", "x1000, sum of mean squared distances both ways", "cls/c: no surface found",
                  "latent_size", "torch", "mitsuba", "renders/cls/a/turntable.gif", "no renders"):
@@ -47,7 +47,7 @@ def test_the_report_tables_plots_failures_and_provenance(tmp_path):
 
 def test_the_page_counts_images_that_do_not_load(tmp_path):
     metrics = fake_evaluation(tmp_path)
-    report = write_report(tmp_path, metrics, frames=8)
+    report = write_report(tmp_path, metrics)
     assert 'data-broken-images="0"' in load_in_browser(report, ARTIFACTS / "report_ok.png")
     (tmp_path / "eval" / "renders" / "cls" / "a" / "frames" / "000" / "depth_error.png").unlink()
     page = load_in_browser(report, ARTIFACTS / "report_broken.png")

@@ -26,7 +26,7 @@ import pytest
 import torch
 
 from sdfrender.image_regression import Tolerance, compare_render_sets, load_render_set, save_render_set, write_diff_page
-from sdfrender.regress import depth_range, render_views
+from sdfrender.regress import render_views
 from sdfrender.render_backend import use_backend
 from sdfrender.rigs import Rig, load_rig
 from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus
@@ -43,14 +43,13 @@ COOPVEC_RIG = dataclasses.replace(RIG, frames=2)  # the Dr.Jit-native evaluator 
 @pytest.fixture(scope="module")
 def gt_meshes(tmp_path_factory, shipped_meshes):
     """The shipped CC0 meshes normalized as prepare does, as PLY files for Mitsuba."""
-    import trimesh
-
+    from sdfrender.atomic_io import write_ply
     from sdfrender.prepare import load_normalized
 
     folder = tmp_path_factory.mktemp("gt")
     for name in ("spot", "bob"):
         mesh, _ = load_normalized(shipped_meshes / "cc0" / f"{name}.obj")
-        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(folder / f"{name}.ply")
+        write_ply(folder / f"{name}.ply", mesh.vertices, mesh.faces)
     return folder
 
 
@@ -114,7 +113,7 @@ def check(case: str, result, reference_path: Path | None = None, diffs: Path = D
     reference = load_render_set(reference_path)
     comparison = compare_render_sets(case, reference, result, TOLERANCE)
     page = None if comparison.passed else write_diff_page(diffs / case.replace(":", "-"), reference, result, comparison,
-                                                           *depth_range(RIG))
+                                                           *RIG.depth_range())
     return comparison, page
 
 
