@@ -3,9 +3,13 @@
 Runs `sdfrender reconstruct`'s two steps on the first --shapes shapes of a
 split, in one run: DeepSDF's fit (800 iterations of 8000 samples) and
 coarse-to-fine marching cubes at --resolution, whose evaluations are
-compared with the (resolution + 1)^3 points of a dense grid.
+compared with the (resolution + 1)^3 points of a dense grid. Meshing runs
+as `reconstruct` does (bf16 where the CPU has it, values near the surface
+in fp32) and, as the baseline, in fp32 alone (each --repeats times, the fastest
+counted); the largest distance between
+the two meshes' vertices is printed (0 when they are the same mesh).
 
-    python bench/reconstruct.py EXP [--data DATA] [--split test] [--shapes 4] [--resolution 256]
+    python bench/reconstruct.py EXP [--data DATA] [--split test] [--shapes 4] [--resolution 256] [--repeats 2]
 """
 
 from __future__ import annotations
@@ -34,26 +38,53 @@ def main() -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--shapes", type=int, default=4)
     parser.add_argument("--resolution", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=2, help="meshing runs per shape and way; the fastest counts")
     args = parser.parse_args()
     model, _, spec = load_trained(args.experiment)
     dataset = experiment_dataset(args.experiment, args.data)
     fit = FitSpec(precision=default_precision())
     print(f"fit: {fit.iterations} iterations x {fit.samples} samples, {fit.precision}; meshing at N = {args.resolution}")
-    print(f"{'shape':<28}{'fit s':>8}{'mesh s':>8}{'total s':>9}{'evaluations':>13}{'of dense':>10}")
+    print(f"{'shape':<28}{'fit s':>8}{'mesh s':>8}{'total s':>9}{'evaluations':>13}{'of dense':>10}"
+          f"{'fp32 mesh':>10}{'vertex gap':>11}")
     rows = []
     for shape_id in dataset.split_shapes(args.split)[: args.shapes]:
         samples = ShapeSamples.load([shape_id], [dataset.samples(shape_id)])
         start = time.perf_counter()
         fitted, _ = fit_shape(model.network, spec.training, samples.positive[0], samples.negative[0], fit)
         fitted_at = time.perf_counter()
-        mesh = extract_mesh(ShapeField(fitted, 0).evaluate, args.resolution)
-        meshed_at = time.perf_counter()
-        rows.append((fitted_at - start, meshed_at - fitted_at, mesh.evaluations / mesh.dense_evaluations))
+        field = ShapeField(fitted, 0)
+        mixed_sdf = field.meshing_sdf(fit.precision, exact_below=2 * 2.0 / args.resolution)  # as reconstruct meshes
+        fp32_sdf = field.meshing_sdf("fp32", 0.0)
+        mesh, mesh_s = best_of(args.repeats, lambda: extract_mesh(mixed_sdf, args.resolution))
+        baseline, baseline_s = best_of(args.repeats, lambda: extract_mesh(fp32_sdf, args.resolution))
+        rows.append((fitted_at - start, mesh_s, baseline_s, mesh.evaluations / mesh.dense_evaluations))
         print(f"{shape_id:<28}{rows[-1][0]:>8.1f}{rows[-1][1]:>8.1f}{rows[-1][0] + rows[-1][1]:>9.1f}"
-              f"{mesh.evaluations:>13,}{rows[-1][2]:>10.1%}", flush=True)
-    fit_s, mesh_s, share = np.median(np.array(rows), axis=0)
+              f"{mesh.evaluations:>13,}{rows[-1][3]:>10.1%}{baseline_s:>10.1f}{vertex_gap(mesh, baseline):>11.1e}", flush=True)
+    fit_s, mesh_s, baseline_s, share = np.median(np.array(rows), axis=0)
     print(f"median: fit {fit_s:.1f} s, mesh {mesh_s:.1f} s, total {fit_s + mesh_s:.1f} s per shape; "
-          f"meshing evaluates {share:.1%} of the dense grid")
+          f"meshing evaluates {share:.1%} of the dense grid; fp32 meshing {baseline_s:.1f} s "
+          f"({baseline_s / mesh_s:.2f}x the time)")
+
+
+def best_of(repeats: int, run):
+    """(result, fewest seconds) of ``repeats`` runs: this machine's timings are noisy."""
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = run()
+        seconds.append(time.perf_counter() - start)
+    return result, min(seconds)
+
+
+def vertex_gap(mesh, other) -> float:
+    """The largest distance from a vertex of either mesh to the other's nearest vertex."""
+    from scipy.spatial import cKDTree
+
+    if not (mesh.ok and other.ok):
+        return float("nan")
+    there = cKDTree(other.vertices).query(mesh.vertices)[0]
+    back = cKDTree(mesh.vertices).query(other.vertices)[0]
+    return float(max(there.max(), back.max()))
 
 
 if __name__ == "__main__":

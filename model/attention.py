@@ -15,12 +15,18 @@ depend on its batch. Forms:
 
 Each form is one pre-norm attention block with a residual connection; the
 result (width D) is what the DeepSDF decoder receives, beside f.
+
+The block is nn.MultiheadAttention's computation on its parameters (so
+checkpoints and the Dr.Jit port read the same tensors), written out for the
+CPU: the code's share of a token is computed once per shape, and the average
+over queries is taken before the output projection.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 class AttentionConditioner(nn.Module):
@@ -41,17 +47,38 @@ class AttentionConditioner(nn.Module):
         self.output_size = width
 
     def forward(self, latent: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """latent (..., L) and features (..., F) -> (..., D)."""
-        batch_shape = latent.shape[:-1]
-        z = latent.reshape(-1, self.tokens, latent.shape[-1] // self.tokens)
-        f = features.reshape(-1, 1, features.shape[-1])
-        tokens = self.to_token(torch.cat([z, f.expand(-1, self.tokens, -1)], dim=-1)) + self.token_embedding
+        """latent (B, P or 1, L) and features (B, P, F) -> (B, P, D)."""
+        batch_shape = features.shape[:-1]
+        z = latent.unflatten(-1, (self.tokens, -1))
+        weight_z, weight_f = self.to_token.weight.split([z.shape[-1], features.shape[-1]], dim=1)
+        # W [z_k, f] + b + e_k as W_z z_k + (W_f f + b + e_k): a global code's part once per shape
+        tokens = F.linear(z, weight_z) + (F.linear(features, weight_f, self.to_token.bias)[..., None, :] + self.token_embedding)
+        tokens = tokens.reshape(-1, self.tokens, self.output_size)
         if self.form in ("self", "single_token"):
             query = tokens
         elif self.form == "cross_coords":
-            query = self.to_query(f)
+            query = self.to_query(features).reshape(-1, 1, self.output_size)
         else:
-            query = self.to_query(z)
-        keys = self.norm_tokens(tokens)
-        attended, _ = self.attention(self.norm_query(query), keys, keys, need_weights=False)
-        return (query + attended).mean(dim=1).reshape(*batch_shape, -1)
+            query = self.to_query(z).expand(*batch_shape, -1, -1).reshape(-1, self.tokens, self.output_size)
+        attended = self._attend_mean(self.norm_query(query), self.norm_tokens(tokens))
+        return (query.mean(dim=1) + attended).reshape(*batch_shape, -1)
+
+    def _attend_mean(self, query: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+        """The mean over queries of ``self.attention(query, keys, keys)``: (N, Q, D), (N, K, D) -> (N, D).
+
+        The same multi-head attention (and parameters) as nn.MultiheadAttention,
+        averaged before the output projection, which is linear: the mean of the
+        softmax weights over the queries mixes the values once per head."""
+        attention = self.attention
+        width, heads = attention.embed_dim, attention.num_heads
+        scale = (width // heads) ** -0.5
+        weight_q, weight_kv = attention.in_proj_weight.split([width, 2 * width])
+        bias_q, bias_kv = attention.in_proj_bias.split([width, 2 * width])
+        q = F.linear(query, weight_q * scale, bias_q * scale).unflatten(-1, (heads, -1)).transpose(1, 2)
+        k, v = F.linear(keys, weight_kv, bias_kv).unflatten(-1, (2, heads, -1)).permute(2, 0, 3, 1, 4)
+        # key-major scores (K, N, heads, Q): softmax over the leading axis and the mixing below run as
+        # wide element-wise passes; torch's CPU kernels are slow on trailing axes of length K and Q
+        scores = torch.einsum("nhqd,nhkd->knhq", q, k)
+        weights = torch.softmax(scores, dim=0).mean(dim=-1)
+        mixed = (weights.permute(1, 2, 0)[..., None] * v).sum(dim=-2)
+        return attention.out_proj(mixed.reshape(-1, width))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from typing import Callable
 
 import numpy as np
 import torch
@@ -46,7 +47,26 @@ class ShapeField:
         with torch.no_grad(), parametrize.cached():  # weight norm computed once, not per chunk
             parts = [self(torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=device))
                      for start in range(0, len(points), chunk)]
-        return torch.cat(parts).cpu().numpy() if parts else np.zeros(0, np.float32)
+        return torch.cat(parts).float().cpu().numpy() if parts else np.zeros(0, np.float32)
+
+    def meshing_sdf(self, precision: str, exact_below: float) -> Callable[[np.ndarray], np.ndarray]:
+        """A fast SDF for meshing: the fp32 or bf16 inference copy; with bf16, every value
+        smaller than ``exact_below`` in magnitude is recomputed in fp32. With ``exact_below``
+        a couple of voxels, the values that place marching-cubes vertices (both ends of an
+        edge that crosses zero) are the fp32 ones, and bf16's error (about 1e-3) only
+        touches values far from the surface, where it cannot flip a sign."""
+        precise = self.for_inference(torch.float32)
+        if precision == "fp32":
+            return precise.evaluate
+        fast = self.for_inference(torch.bfloat16)
+
+        def sdf(points: np.ndarray) -> np.ndarray:
+            values = fast.evaluate(points)
+            near = np.abs(values) < exact_below
+            values[near] = precise.evaluate(points[near])
+            return values
+
+        return sdf
 
     def export(self) -> dict[str, np.ndarray]:
         """Every tensor the forward pass needs, weight norm folded in, and this shape's code."""

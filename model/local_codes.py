@@ -41,8 +41,9 @@ class ShapeCodes(nn.Module):
         self.latent.weight.mul_((self.latent.max_norm / (norms + 1e-7)).clamp(max=1.0))
 
     def forward(self, shape_index: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Codes at the points: shape_index (B,), features (B, P, F) -> (B, P, L)."""
-        z = self.latent(shape_index)[:, None, :].expand(-1, features.shape[1], -1)
+        """Codes at the points: shape_index (B,), features (B, P, F) -> (B, P, L) with local codes,
+        else the shapes' global codes (B, 1, L), which hold for every point."""
+        z = self.latent(shape_index)[:, None, :]
         if not self.local:
             return z
         hidden = torch.relu(torch.baddbmm(self.b1[shape_index], features, self.w1[shape_index]))

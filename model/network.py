@@ -40,9 +40,9 @@ class SDFNetwork(nn.Module):
         self.decoder = DeepSDFDecoder(decoder_input, spec.hidden, spec.latent_in, spec.dropout, spec.weight_norm)
 
     def forward(self, codes: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """codes (..., L) and encoded points (..., F) -> sdf (...)."""
+        """codes (B, P or 1, L) and encoded points (B, P, F) -> sdf (B, P); a code of shape (B, 1, L) holds for all P points."""
         conditioned = codes if self.conditioner is None else self.conditioner(codes, features)
-        return self.decoder(torch.cat([conditioned, features], dim=-1))
+        return self.decoder([conditioned, features])
 
 
 class AutoDecoder(nn.Module):

@@ -277,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     fitter.add_argument("--samples", type=int, default=8000, help="samples per iteration (default: 8000)")
     fitter.add_argument("--lr", type=float, default=5e-3, help="learning rate (default: 5e-3)")
     fitter.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
-                        help="auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
+                        help="of the fit, and of meshing away from the surface (values near it are fp32); "
+                             "auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
     fitter.add_argument("--resolution", type=int, default=256, help="marching-cubes cells per axis (default: 256)")
     fitter.add_argument("--original-frame", action="store_true", help="also write meshes in each input mesh's frame")
     fitter.add_argument("--quiet", action="store_true", help="no progress bar")
