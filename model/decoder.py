@@ -7,11 +7,10 @@ a plain linear output layer and tanh. With input 259 (latent 256 + xyz),
 8 x 512 and latent_in (4,) it has 1,843,195 parameters.
 
 The input arrives in parts (the code, the encoded point) whose
-concatenation is the published input. The layers that read it apply each
-part's columns of the weight to that part and add the results, so a part
-that is the same for every point of a shape (a global code, shape (B, 1, L))
-is multiplied once per shape instead of once per point, and the input is
-never copied into a concatenation.
+concatenation is the published input. In the layers that read it, the parts
+given per point share one matmul, and a part given once per shape (a global
+code, shape (B, 1, L)) is multiplied once per shape and joins the bias, so
+it is neither copied to every point nor multiplied at every point.
 """
 
 from __future__ import annotations
@@ -54,9 +53,17 @@ class DeepSDFDecoder(nn.Module):
 
 
 def _joined_linear(layer: nn.Linear, parts: list[torch.Tensor]) -> torch.Tensor:
-    """layer(cat(parts)) without the concatenation; parts broadcast against each other."""
+    """layer(cat(parts)) for parts (B, P or 1, width): the parts given per point share one
+    matmul; a part given once per shape (B, 1, width) joins the bias, added inside the matmul."""
+    points = max(part.shape[-2] for part in parts)
     weights = layer.weight.split([part.shape[-1] for part in parts], dim=1)
-    result = F.linear(parts[0], weights[0], layer.bias)
-    for part, weight in zip(parts[1:], weights[1:]):
-        result = result + F.linear(part, weight)
-    return result
+    shared = [(part, weight) for part, weight in zip(parts, weights) if part.shape[-2] < points]
+    varying = [(part, weight) for part, weight in zip(parts, weights) if part.shape[-2] == points]
+    inputs = torch.cat([part for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
+    weight = torch.cat([weight for _, weight in varying], dim=1)
+    if not shared:
+        return F.linear(inputs, weight, layer.bias)
+    # the per-shape term in the weights' precision (under bf16 autocast a matmul would round it
+    # before it joins the bias); it is B x width products, not B x P
+    bias = layer.bias + sum((part[..., None, :] * weight).sum(dim=-1) for part, weight in shared)
+    return torch.baddbmm(bias, inputs, weight.t().expand(len(inputs), -1, -1))
