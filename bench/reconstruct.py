@@ -28,6 +28,7 @@ from model.field import ShapeField  # noqa: E402
 from model.fitting import FitSpec, fit_shape  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
 from model.samples import ShapeSamples  # noqa: E402
+from sdfrender.mesh_metrics import largest_vertex_gap  # noqa: E402
 from sdfrender.reconstruct import default_precision, experiment_dataset  # noqa: E402
 
 
@@ -53,8 +54,8 @@ def main() -> None:
         fitted, _ = fit_shape(model.network, spec.training, samples.positive[0], samples.negative[0], fit)
         fitted_at = time.perf_counter()
         field = ShapeField(fitted, 0)
-        mixed_sdf = field.meshing_sdf(fit.precision, exact_below=2 * 2.0 / args.resolution)  # as reconstruct meshes
-        fp32_sdf = field.meshing_sdf("fp32", 0.0)
+        mixed_sdf = field.meshing_sdf(fit.precision, args.resolution)  # as reconstruct meshes
+        fp32_sdf = field.meshing_sdf("fp32", args.resolution)
         mesh, mesh_s = best_of(args.repeats, lambda: extract_mesh(mixed_sdf, args.resolution))
         baseline, baseline_s = best_of(args.repeats, lambda: extract_mesh(fp32_sdf, args.resolution))
         rows.append((fitted_at - start, mesh_s, baseline_s, mesh.evaluations / mesh.dense_evaluations))
@@ -77,14 +78,7 @@ def best_of(repeats: int, run):
 
 
 def vertex_gap(mesh, other) -> float:
-    """The largest distance from a vertex of either mesh to the other's nearest vertex."""
-    from scipy.spatial import cKDTree
-
-    if not (mesh.ok and other.ok):
-        return float("nan")
-    there = cKDTree(other.vertices).query(mesh.vertices)[0]
-    back = cKDTree(mesh.vertices).query(other.vertices)[0]
-    return float(max(there.max(), back.max()))
+    return largest_vertex_gap(mesh.vertices, other.vertices) if mesh.ok and other.ok else float("nan")
 
 
 if __name__ == "__main__":

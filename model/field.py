@@ -49,16 +49,16 @@ class ShapeField:
                      for start in range(0, len(points), chunk)]
         return torch.cat(parts).float().cpu().numpy() if parts else np.zeros(0, np.float32)
 
-    def meshing_sdf(self, precision: str, exact_below: float) -> Callable[[np.ndarray], np.ndarray]:
-        """A fast SDF for meshing: the fp32 or bf16 inference copy; with bf16, every value
-        smaller than ``exact_below`` in magnitude is recomputed in fp32. With ``exact_below``
-        a couple of voxels, the values that place marching-cubes vertices (both ends of an
-        edge that crosses zero) are the fp32 ones, and bf16's error (about 1e-3) only
-        touches values far from the surface, where it cannot flip a sign."""
+    def meshing_sdf(self, precision: str, resolution: int, exact_voxels: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
+        """A fast SDF for meshing at ``resolution``: the fp32 or bf16 inference copy; with bf16,
+        every value within ``exact_voxels`` voxels of zero is recomputed in fp32. Those include
+        the values that place marching-cubes vertices (both ends of an edge that crosses zero),
+        so the mesh is the fp32 mesh; bf16's error (about 1e-3) only touches values far from
+        the surface, where it cannot flip a sign."""
         precise = self.for_inference(torch.float32)
         if precision == "fp32":
             return precise.evaluate
-        fast = self.for_inference(torch.bfloat16)
+        fast, exact_below = self.for_inference(torch.bfloat16), exact_voxels * 2.0 / resolution
 
         def sdf(points: np.ndarray) -> np.ndarray:
             values = fast.evaluate(points)

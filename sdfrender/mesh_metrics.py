@@ -37,3 +37,10 @@ def mesh_metrics(predicted: np.ndarray, predicted_normals: np.ndarray, truth: np
         precision, recall = np.mean(to_truth < threshold), np.mean(to_predicted < threshold)
         metrics[f"fscore@{threshold}"] = float(2 * precision * recall / (precision + recall)) if precision + recall else 0.0
     return metrics
+
+
+def largest_vertex_gap(vertices: np.ndarray, other: np.ndarray) -> float:
+    """The largest distance from a vertex of either set to the other set's nearest vertex (0: the same vertices)."""
+    from scipy.spatial import cKDTree
+
+    return float(max(cKDTree(other).query(vertices)[0].max(), cKDTree(vertices).query(other)[0].max()))

@@ -93,7 +93,7 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
-    precision, voxel = fit.precision if fit is not None else default_precision(), 2.0 / resolution
+    precision = fit.precision if fit is not None else default_precision()
     bar = tqdm(shape_ids, desc=f"reconstruct {split}", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
@@ -114,7 +114,7 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         fitted_at = time.perf_counter()
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
-        mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, exact_below=2 * voxel), resolution)
+        mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
         record.update(fit_loss=losses[-1] if losses else None, fit_seconds=round(fitted_at - start, 2),
                       mesh_seconds=round(time.perf_counter() - fitted_at, 2),
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.meshing import extract_mesh
-from sdfrender.mesh_metrics import mesh_metrics
+from sdfrender.mesh_metrics import largest_vertex_gap, mesh_metrics
 
 
 def sphere(radius=0.6, centre=(0.1, -0.05, 0.0)):
@@ -47,21 +47,15 @@ def test_no_surface_is_a_result_not_a_crash():
 def test_bf16_meshing_gives_the_fp32_mesh_of_a_trained_model():
     """Meshing in bf16 with the values near the surface recomputed in fp32 (what reconstruct
     does) places every vertex where fp32 meshing does; bf16 alone does not."""
-    from scipy.spatial import cKDTree
-
     from model.checkpoint import load_trained
     from model.field import ShapeField
     from sdfrender.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 64
-    fp32 = extract_mesh(field.meshing_sdf("fp32", 0.0), resolution)
-
-    def vertex_gap(mesh):
-        return max(cKDTree(fp32.vertices).query(mesh.vertices)[0].max(), cKDTree(mesh.vertices).query(fp32.vertices)[0].max())
-
-    mixed = extract_mesh(field.meshing_sdf("bf16", exact_below=2 * 2.0 / resolution), resolution)
-    bf16_alone = extract_mesh(field.meshing_sdf("bf16", exact_below=0.0), resolution)
+    fp32 = extract_mesh(field.meshing_sdf("fp32", resolution), resolution)
+    mixed = extract_mesh(field.meshing_sdf("bf16", resolution), resolution)
+    bf16_alone = extract_mesh(field.meshing_sdf("bf16", resolution, exact_voxels=0.0), resolution)
     assert fp32.ok and len(mixed.vertices) == len(fp32.vertices)
-    assert vertex_gap(mixed) < 1e-6
-    assert vertex_gap(bf16_alone) > 1e-5
+    assert largest_vertex_gap(mixed.vertices, fp32.vertices) < 1e-6
+    assert largest_vertex_gap(bf16_alone.vertices, fp32.vertices) > 1e-5
