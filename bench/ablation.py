@@ -1,17 +1,18 @@
 """The AttentionSDF ablation (the paper's Table 2) at CPU size: train, reconstruct, evaluate, compare.
 
-Every variant's shipped CPU spec is trained with the same reduced budget
-(``--epochs``, the learning-rate step half-way) on the same training split,
-reconstructs the same held-out split, and is evaluated with mesh and image
-metrics; then ``sdfrender compare`` writes the table. Each stage runs the
-public CLI and is resumable: rerunning the same command skips finished work.
+Every variant's shipped CPU spec is trained with the same budget on the
+same training split, reconstructs the same held-out split, and is evaluated
+with mesh and image metrics; then ``sdfrender compare`` writes the table.
+Each stage runs the public CLI and is resumable: rerunning the same command
+skips finished work.
 
     python bench/ablation.py --data DATA --train-split air30 --test-split air_test8 --out ablation
 
-The defaults (100 epochs, 400 fitting iterations, meshes at 128^3, image
-metrics at 128 px) keep the seven variants within about an hour and a half
-on 2 cores; they are lower than the papers' budgets, so the table compares
-the variants at equal, small budgets.
+The defaults are the specs' own budget (300 epochs, learning rates halved at
+150) and reconstruction's (800 fitting iterations), with meshes at 128^3 and
+image metrics at 128 px: a few hours on 2 cores. ``--epochs N`` trains every
+variant for N epochs instead (the learning-rate step half-way), for a quick
+comparison at an equal, smaller budget.
 """
 
 from __future__ import annotations
@@ -42,13 +43,15 @@ def sdfrender(*args: str) -> None:
     subprocess.run(command, check=True)
 
 
-def reduced_spec(variant: str, epochs: int, out: Path) -> Path:
-    """The shipped spec with the ablation's epoch budget, written once into OUT/specs/."""
+def ablation_spec(variant: str, epochs: int | None, out: Path) -> Path:
+    """The shipped spec, with ``epochs`` (the learning-rate step half-way) if given, written once into OUT/specs/."""
     path = out / "specs" / f"{variant}.json"
     if not path.is_file():
         spec = json.loads((SHIPPED_SPECS / f"{variant}.json").read_text())
-        spec["training"].update(epochs=epochs, lr_step_epochs=max(1, epochs // 2),
-                                checkpoint_every=max(1, epochs // 4))
+        if epochs is not None:
+            training = spec["training"]
+            training.update(epochs=epochs, lr_step_epochs=max(1, epochs // 2),
+                            checkpoint_every=min(training.get("checkpoint_every", epochs), epochs))
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(spec, indent=2) + "\n")
     return path
@@ -60,8 +63,8 @@ def main() -> None:
     parser.add_argument("--train-split", default="train")
     parser.add_argument("--test-split", default="test")
     parser.add_argument("--out", required=True, help="folder of the experiments and the comparison")
-    parser.add_argument("--epochs", type=int, default=100)
-    parser.add_argument("--iterations", type=int, default=400, help="reconstruction iterations")
+    parser.add_argument("--epochs", type=int, help="train every variant this many epochs (default: the spec's own)")
+    parser.add_argument("--iterations", type=int, default=800, help="reconstruction iterations (default: 800)")
     parser.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
     parser.add_argument("--precision", default="bf16", choices=["fp32", "bf16"], help="training precision")
     parser.add_argument("--rig", default=str(Path(__file__).parent / "ablation_rig.json"),
@@ -74,7 +77,7 @@ def main() -> None:
     for variant in args.variants:
         experiment = out / variant
         start = time.perf_counter()
-        spec = reduced_spec(variant, args.epochs, out)
+        spec = ablation_spec(variant, args.epochs, out)
         resume = ["--resume"] if (experiment / "checkpoints" / "latest.pt").is_file() else []
         sdfrender("train", "--spec", str(spec), "--data", args.data, "--split", args.train_split,
                   "--out", str(experiment), "--precision", args.precision, "--quiet", *resume)

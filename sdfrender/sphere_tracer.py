@@ -11,18 +11,27 @@ compacted with ``dr.compress``):
    surface, and the minimum step (about half a pixel's footprint at the
    rigs' distance) makes the ray cross the surface instead of creeping
    towards it. Steps are over-relaxed (w = ``over_relaxation``, Keinert et
-   al. 2014, "Enhanced Sphere Tracing"): where the unbounding spheres of two
-   samples do not overlap, the ray steps back and goes on with w = 1, so
-   rays grazing a surface need far fewer steps. With an empty-space grid,
-   rays skip the blocks that hold no surface without evaluating the SDF;
+   al. 2014, "Enhanced Sphere Tracing"): where an over-relaxed step was
+   longer than the plain one and the unbounding spheres of its two samples
+   do not overlap, the ray steps back and goes on with w = 1, so rays
+   grazing a surface need far fewer steps. A ray whose SDF falls along it
+   also takes the secant step to where the line through its last two
+   samples crosses zero, plus half a minimum step, capped at
+   ``max_secant_step``: near the surface, where sphere steps shrink to the
+   minimum step, rays approaching at a slant reach it in one or two steps
+   instead of creeping (about a third fewer evaluations per frame on the
+   trained DeepSDFs measured; bench/render.py). Like the minimum step, this
+   can cross a feature thinner along the ray than the step without seeing
+   it. With an empty-space grid, rays skip the blocks that hold no surface
+   without evaluating the SDF;
 3. a hit is a sign change: the last two samples bracket the surface. A ray
    that leaves the sphere is a miss, and so is one still marching after
    ``max_steps`` (counted as unconverged). Grazing rays that pass close to
    the surface without crossing it stay misses, so silhouettes are exact up
-   to features thinner than ``min_step``;
+   to features thinner along the ray than the step that crossed them;
 4. refine hits with precise evaluations of the Illinois variant of false
    position inside the bracket, until |f| < ``refine_tolerance`` (at most
-   ``refine_steps``; usually one);
+   ``refine_steps``);
 5. one reverse-mode AD pass at the refined hits gives the normals (the
    normalized gradient) and a last Newton correction of the depth from the
    same evaluation.
@@ -51,8 +60,11 @@ class TraceSettings:
     max_step: float = 0.1
     min_step: float = 4e-3
     over_relaxation: float = 1.6
+    max_secant_step: float = 3.2e-2  # 8 minimum steps
+    min_secant_slope: float = 0.05   # rays nearly parallel to the surface keep sphere steps
     refine_steps: int = 4
-    refine_tolerance: float = 2e-4  # refinement stops where |f| is below this; a Newton step finishes
+    refine_tolerance: float = 2e-5  # refinement stops where |f| is below this; a Newton step finishes
+    # (tight enough that evaluators of different marching precision end at the same points)
     precise_band: float = 5e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
     # bf16 autocast errs by at most ~4e-3 on the trained DeepSDFs measured (bench/render.py prints it)
 
@@ -87,6 +99,7 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
     t, far = dr.gather(Float, near, ray), dr.gather(Float, far, ray)
     t_before, f_before = Float(t), dr.full(Float, dr.inf, dr.width(ray))
     relax = dr.full(Float, settings.over_relaxation, dr.width(ray))
+    risky = dr.zeros(mi.Bool, dr.width(ray))  # the last step was over-relaxed beyond the plain one
 
     hit = dr.zeros(mi.Bool, count)
     hit_t, hit_f, hit_t_before, hit_f_before = (dr.zeros(Float, count) for _ in range(4))
@@ -101,8 +114,8 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
             t = advanced
             live = dr.compress(t < far)
             if dr.width(live) < dr.width(ray):
-                ray, far, t, t_before, f_before, relax, o, d = (
-                    dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, o, d))
+                ray, far, t, t_before, f_before, relax, risky, o, d = (
+                    dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, risky, o, d))
             if dr.width(ray) == 0:
                 break
         points = o + d * t
@@ -114,18 +127,25 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
                 dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
                 evaluations += dr.width(near)
         # an over-relaxed step is only safe if the spheres of the two samples overlap; else step back
-        failed = (relax > 1) & dr.isfinite(f_before) & (f + f_before < t - t_before)
+        failed = risky & dr.isfinite(f_before) & (f + f_before < t - t_before)
         crossed = ~failed & (f < 0)
         for target, value in ((hit_t, t), (hit_f, f), (hit_t_before, t_before), (hit_f_before, f_before)):
             dr.scatter(target, value, ray, crossed)
         dr.scatter(hit, True, ray, crossed)
         relax = dr.select(failed, 1.0, relax)
         base_t, base_f = dr.select(failed, t_before, t), dr.select(failed, f_before, f)
-        step = dr.maximum(relax * settings.step_factor * dr.minimum(base_f, settings.max_step), settings.min_step)
+        sphere_step = settings.step_factor * dr.minimum(base_f, settings.max_step)
+        relaxed_step = dr.maximum(relax * sphere_step, settings.min_step)
+        slope = (f_before - f) / (t - t_before)  # how fast the SDF falls along the ray
+        secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
+        secant = ~failed & dr.isfinite(f_before) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
+        step = dr.select(secant, secant_step, relaxed_step)
+        risky = ~secant & (relaxed_step > dr.maximum(sphere_step, settings.min_step))
         keep = dr.compress(~crossed & (t < far))
-        ray, far, t_before, f_before, relax = (dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax))
+        ray, far, t_before, f_before, relax, risky = (
+            dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax, risky))
         t = dr.minimum(t_before + dr.gather(Float, step, keep), far)
-        dr.eval(ray, far, t, t_before, f_before, relax, hit, hit_t, hit_f, hit_t_before, hit_f_before)
+        dr.eval(ray, far, t, t_before, f_before, relax, risky, hit, hit_t, hit_f, hit_t_before, hit_f_before)
     unconverged = dr.width(ray)
 
     # 4. refine the hits inside their brackets [t0 (f0 >= 0), t1 (f1 < 0)]

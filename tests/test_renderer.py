@@ -34,11 +34,12 @@ def mitsuba_sphere(rig: Rig, frame: int) -> DepthNormals:
     return DepthNormals(image[..., 0], image[..., 1:4])
 
 
-def trace_view(evaluator, rig: Rig, frame: int, empty_space=None):
-    from sdfrender.sphere_tracer import trace
+def trace_view(evaluator, rig: Rig, frame: int, empty_space=None, **settings):
+    from sdfrender.sphere_tracer import TraceSettings, trace
 
     origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
-    return trace(origins, directions, evaluator, (rig.resolution, rig.resolution), empty_space=empty_space)
+    return trace(origins, directions, evaluator, (rig.resolution, rig.resolution), TraceSettings(**settings),
+                 empty_space=empty_space)
 
 
 @pytest.mark.parametrize("frame", [0, 5])
@@ -69,6 +70,22 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
     assert (plain.image.hit == skipping.image.hit).all()
     assert np.abs(plain.image.depth - skipping.image.depth).max() < 1e-4
     assert skipping.evaluations < 0.5 * plain.evaluations
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_secant_steps_change_nothing_but_the_cost(shape):
+    """Secant steps near the surface (off when capped at 0) give the same image from fewer evaluations."""
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sphere_steps = trace_view(sdf, rig, 2, grid, max_secant_step=0.0)
+    secant_steps = trace_view(sdf, rig, 2, grid)
+    assert (sphere_steps.image.hit == secant_steps.image.hit).all()
+    assert np.abs(sphere_steps.image.depth - secant_steps.image.depth).max() < 1e-5
+    assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
 WALK_OUTSIDE_ITS_CELL = """
