@@ -28,4 +28,6 @@ class FastDropout(nn.Module):
             return nn.functional.dropout(x, self.threshold / 256, True)
         seed = int(torch.randint(2**62, (1,)).item())
         mask = torch.frombuffer(bytearray(np.random.default_rng(seed).bytes(x.numel())), dtype=torch.uint8)
-        return (x * (mask.view(x.shape) >= self.threshold)).mul_(self.scale)
+        # 0/1 in x's dtype, in one pass: the product's backward then needs no conversion of a bool mask
+        keep = torch.ge(mask.view(x.shape), self.threshold, out=torch.empty_like(x))
+        return (x * keep).mul_(self.scale)

@@ -131,3 +131,19 @@ def test_exported_weights_reproduce_the_decoder():
         h = h @ tensors[f"decoder.layers.{layer}.weight"].T + tensors[f"decoder.layers.{layer}.bias"]
         h = np.maximum(h, 0) if layer < 4 else np.tanh(h)
     assert np.allclose(h[:, 0], field.evaluate(p), atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fast_dropout_drops_the_given_fraction_and_scales_the_rest(dtype):
+    from model.dropout import FastDropout
+
+    dropout = FastDropout(0.2)
+    x = torch.ones(256, 1024, dtype=dtype, requires_grad=True)
+    y = dropout.train()(x)
+    y.sum().backward()
+    kept = y != 0
+    assert y.dtype == dtype
+    assert abs(kept.float().mean().item() - (1 - 51 / 256)) < 0.005  # 0.2 is rounded to 51/256
+    assert torch.all(y[kept] == torch.tensor(256 / 205, dtype=dtype))
+    assert torch.equal(x.grad, y.detach())  # d(x * keep * scale)/dx = keep * scale
+    assert dropout.eval()(x) is x
