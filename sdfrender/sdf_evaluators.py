@@ -61,6 +61,10 @@ class TorchEvaluator:
     copy for marching), so no weight is recomputed or cast per call, in
     chunks of 4096 points (larger activations cost page faults here)."""
 
+    # torch does the work; between its calls Dr.Jit runs small kernels, and a second Dr.Jit
+    # worker only takes a core from torch's threads (frames 1.2-1.5x slower with two, measured)
+    drjit_threads = 1
+
     def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096):
         self.chunk = chunk
         self.precise_field = field.for_inference(torch.float32)

@@ -85,7 +85,17 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
           empty_space=None) -> TraceResult:
     """Trace rays (Dr.Jit Vector3f, row-major pixels) through ``evaluator``; return images of (height, width).
 
-    ``empty_space``: an optional :class:`~sdfrender.empty_space.EmptySpaceGrid` of the same shape."""
+    ``empty_space``: an optional :class:`~sdfrender.empty_space.EmptySpaceGrid` of the same shape.
+    Dr.Jit runs on at most ``evaluator.drjit_threads`` threads meanwhile, where the evaluator says so."""
+    threads = dr.thread_count()
+    dr.set_thread_count(min(threads, getattr(evaluator, "drjit_threads", threads)))
+    try:
+        return _trace(origins, directions, evaluator, resolution, settings, empty_space)
+    finally:
+        dr.set_thread_count(threads)
+
+
+def _trace(origins, directions, evaluator, resolution, settings, empty_space) -> TraceResult:
     import mitsuba as mi
 
     Float = mi.Float

@@ -88,6 +88,29 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
     assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
+def test_the_tracer_runs_drjit_on_the_threads_the_evaluator_asks_for_and_restores_them():
+    import drjit as dr
+
+    from sdfrender.sdf_evaluators import AnalyticSphere, TorchEvaluator
+
+    class CountingThreads(AnalyticSphere):
+        drjit_threads = 1
+        seen: set = set()
+
+        def __call__(self, points, precise: bool = True):
+            self.seen.add(dr.thread_count())
+            return super().__call__(points, precise)
+
+    assert TorchEvaluator.drjit_threads == 1
+    rig = load_rig("turntable").with_overrides(resolution=64)
+    before = dr.thread_count()
+    sphere = CountingThreads(RADIUS, CENTRE)
+    one_thread = trace_view(sphere, rig, 0)
+    assert sphere.seen == {1} and dr.thread_count() == before
+    all_threads = trace_view(AnalyticSphere(RADIUS, CENTRE), rig, 0)
+    assert np.array_equal(one_thread.image.depth, all_threads.image.depth)
+
+
 WALK_OUTSIDE_ITS_CELL = """
 import numpy as np, mitsuba as mi
 from sdfrender.render_backend import use_backend
