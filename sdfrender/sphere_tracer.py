@@ -66,7 +66,7 @@ class TraceSettings:
     refine_tolerance: float = 2e-5  # refinement stops where |f| is below this; a Newton step finishes
     # (tight enough that evaluators of different marching precision end at the same points)
     precise_band: float = 5e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
-    # bf16 autocast errs by at most ~4e-3 on the trained DeepSDFs measured (bench/render.py prints it)
+    # the largest bf16 error near the surface measured on trained DeepSDFs was 1.6e-3 (bench/render.py prints it)
 
 
 @dataclass
@@ -136,8 +136,9 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
             if dr.width(near):
                 dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
                 evaluations += dr.width(near)
+        adjacent = dr.isfinite(f_before)  # the last sample is the one just before this one
         # an over-relaxed step is only safe if the spheres of the two samples overlap; else step back
-        failed = risky & dr.isfinite(f_before) & (f + f_before < t - t_before)
+        failed = risky & adjacent & (f + f_before < t - t_before)
         crossed = ~failed & (f < 0)
         for target, value in ((hit_t, t), (hit_f, f), (hit_t_before, t_before), (hit_f_before, f_before)):
             dr.scatter(target, value, ray, crossed)
@@ -145,12 +146,13 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         relax = dr.select(failed, 1.0, relax)
         base_t, base_f = dr.select(failed, t_before, t), dr.select(failed, f_before, f)
         sphere_step = settings.step_factor * dr.minimum(base_f, settings.max_step)
+        plain_step = dr.maximum(sphere_step, settings.min_step)
         relaxed_step = dr.maximum(relax * sphere_step, settings.min_step)
         slope = (f_before - f) / (t - t_before)  # how fast the SDF falls along the ray
         secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
-        secant = ~failed & dr.isfinite(f_before) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
+        secant = ~failed & adjacent & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
         step = dr.select(secant, secant_step, relaxed_step)
-        risky = ~secant & (relaxed_step > dr.maximum(sphere_step, settings.min_step))
+        risky = ~secant & (relaxed_step > plain_step)
         keep = dr.compress(~crossed & (t < far))
         ray, far, t_before, f_before, relax, risky = (
             dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax, risky))

@@ -95,7 +95,10 @@ def test_the_tracer_runs_drjit_on_the_threads_the_evaluator_asks_for_and_restore
 
     class CountingThreads(AnalyticSphere):
         drjit_threads = 1
-        seen: set = set()
+
+        def __init__(self, *args):
+            super().__init__(*args)
+            self.seen = set()
 
         def __call__(self, points, precise: bool = True):
             self.seen.add(dr.thread_count())
