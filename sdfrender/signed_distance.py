@@ -10,9 +10,10 @@ Method (documented in the README, "How signs are computed"):
 2. **Distance.** The exact Euclidean distance to the nearest triangle, from an
    AABB tree (``igl.point_mesh_squared_distance``; checked against a
    brute-force search over all triangles in the tests).
-3. **Sign.** The generalized winding number w (Jacobson et al. 2013) in its
-   fast hierarchical form (Barill et al. 2018, ``igl.fast_winding_number``):
-   inside where w > 0.5. For a closed mesh w is exactly 1 inside and 0
+3. **Sign.** The generalized winding number w (Jacobson et al. 2013),
+   inside where w > 0.5, summed exactly over all triangles
+   (``igl.winding_number``) or in its fast hierarchical form (Barill et al.
+   2018, ``igl.fast_winding_number``), whichever this mesh makes cheaper. For a closed mesh w is exactly 1 inside and 0
    outside; for open, multi-part or self-intersecting meshes it degrades
    smoothly (a hole lowers w near it instead of flipping whole regions, and
    overlapping parts add up to w >= 1, still inside). A ball around a point,
@@ -32,12 +33,17 @@ is unaffected).
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from .mesh_loading import TriangleMesh
 
 INSIDE_WINDING_NUMBER = 0.5
 GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512, 1024)  # cells per side of [-1,1]^3, coarse to fine
+MORTON_BITS = 10  # the finest level has 2^10 cells per side
+FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical winding number
+EXACT_COST_PER_NEAR_TRIANGLE, EXACT_COST_OFFSET = 5.0, 400.0  # see _cheaper_winding_number
 
 
 def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
@@ -61,9 +67,19 @@ def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 
 def winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     """Fast generalized winding number of the (oriented) mesh at each point."""
+    return _in_spatial_order(lambda batch: _fast_winding_number(mesh, batch), points)
+
+
+def _fast_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     import igl
 
-    return _in_spatial_order(lambda batch: igl.fast_winding_number(mesh.vertices, mesh.faces, batch), points)
+    return igl.fast_winding_number(mesh.vertices, mesh.faces, points)
+
+
+def _exact_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
+    import igl
+
+    return igl.winding_number(mesh.vertices, mesh.faces, points)
 
 
 def signed_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -86,32 +102,82 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
     This gives the same signs as testing every point (tested) at a fraction of
     the cost, which matters most on CAD meshes with long, overlapping
     triangles, where one evaluation near the surface costs ~100 us.
+
+    Points are visited in Morton order of the finest grid, where every cell of
+    every level is one contiguous run, so no level needs a sort.
     """
+    code = _morton_code(points)
+    order = np.argsort(code, kind="stable")
+    q, d, code = np.ascontiguousarray(points[order], dtype=np.float64), distance[order], code[order]
+    evaluate = _cheaper_winding_number(mesh, q, d)
     inside = np.zeros(len(points), dtype=bool)
     pending = np.arange(len(points))
     for cells in GRID_LEVELS:
-        pending = _share_within_balls(mesh, points, distance, inside, pending, cells)
-    inside[pending] = winding_number(mesh, points[pending]) > INSIDE_WINDING_NUMBER
-    return inside
+        cell = code >> (3 * (MORTON_BITS - (cells.bit_length() - 1)))
+        pending = _share_within_balls(evaluate, q, d, cell, inside, pending)
+    inside[pending] = evaluate(q[pending]) > INSIDE_WINDING_NUMBER
+    result = np.empty_like(inside)
+    result[order] = inside
+    return result
 
 
-def _share_within_balls(mesh, points, distance, inside, pending, cells):
-    """Test the farthest-from-surface point of each cell; return the points its ball does not cover."""
+def _share_within_balls(evaluate, points, distance, cell, inside, pending):
+    """Test the farthest-from-surface point of each cell; return the points its ball does not cover.
+
+    ``points`` are in Morton order, so the ``pending`` points of one ``cell`` are one run.
+    """
     if len(pending) == 0:
         return pending
-    q, d = points[pending], distance[pending]
-    cell = np.clip(((q + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
-    key = np.ravel_multi_index(cell.T, (cells,) * 3)
-    order = np.lexsort((-d, key))
-    first_of_cell = np.r_[True, key[order][1:] != key[order][:-1]]
-    lender = np.empty_like(order)
-    lender[order] = order[first_of_cell][np.cumsum(first_of_cell) - 1]
-    covered = np.linalg.norm(q - q[lender], axis=1) < d[lender]
-    tested = np.unique(lender[covered])
+    q, d, key = points[pending], distance[pending], cell[pending]
+    run_start = np.r_[True, key[1:] != key[:-1]]
+    starts, run = np.flatnonzero(run_start), np.cumsum(run_start) - 1
+    farthest = np.flatnonzero(d == np.maximum.reduceat(d, starts)[run])
+    lender_of_run = farthest[np.r_[True, run[farthest][1:] != run[farthest][:-1]]]  # the first farthest point of each run
+    lender = lender_of_run[run]
+    covered = np.einsum("ij,ij->i", q - q[lender], q - q[lender]) < d[lender] ** 2
+    tested = lender_of_run[np.logical_or.reduceat(covered, starts)]
     verdict = np.zeros(len(q), dtype=bool)
-    verdict[tested] = winding_number(mesh, q[tested]) > INSIDE_WINDING_NUMBER
+    verdict[tested] = evaluate(q[tested]) > INSIDE_WINDING_NUMBER
     inside[pending[covered]] = verdict[lender[covered]]
     return pending[~covered]
+
+
+def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray):
+    """The winding-number evaluation expected to be faster on this mesh, as a function of points.
+
+    The exact sum over all triangles (``igl.winding_number``) costs the same
+    for every point; the hierarchical one (``igl.fast_winding_number``) must
+    open every triangle whose bounding sphere, widened by its accuracy factor
+    2, holds the point. Counted at up to 256 near-surface points, that near
+    field predicts its cost (measured here on the 215 shared meshes of up to
+    10k faces: the exact sum wins below about 5 near-field triangles per
+    point plus 400; long CAD slivers make the near field huge, and there the
+    exact sum is up to 2.2x faster). Both give the same signs.
+    """
+    near = np.flatnonzero((distance > 0.003) & (distance < 0.03))
+    probe = points[near[:: max(1, len(near) // 256)][:256]] if len(near) else points[:256]
+    near_field = 0.0
+    for first in range(0, len(mesh.faces), 16384):
+        corners = mesh.vertices[mesh.faces[first : first + 16384]]
+        centre = corners.mean(axis=1)
+        reach = FAST_WINDING_NUMBER_BETA * np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+        squared = (probe**2).sum(1)[:, None] + (centre**2).sum(1)[None] - 2.0 * probe @ centre.T
+        near_field += np.sum(squared < reach**2) / len(probe)
+    exact_is_cheaper = len(mesh.faces) < EXACT_COST_PER_NEAR_TRIANGLE * near_field + EXACT_COST_OFFSET
+    return partial(_exact_winding_number if exact_is_cheaper else _fast_winding_number, mesh)
+
+
+def _morton_code(points: np.ndarray) -> np.ndarray:
+    """Z-order index of each point's cell in the finest grid (2^MORTON_BITS cells per side of [-1,1]^3)."""
+    cells = 1 << MORTON_BITS
+    cell = np.clip(((points + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
+    code = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        bits = cell[:, axis]
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            bits = (bits | (bits << shift)) & mask  # spread 10 bits to every third position
+        code |= bits << (2 - axis)
+    return code
 
 
 def _in_spatial_order(query, points: np.ndarray, cells: int = 64) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 from sdfrender.mesh_loading import TriangleMesh, load_mesh
 from sdfrender.normalization import Normalization
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
-from sdfrender.signed_distance import inside_mask, orient_faces, signed_distance, unsigned_distance, winding_number
+from sdfrender.signed_distance import MORTON_BITS, _cheaper_winding_number, _morton_code, inside_mask, orient_faces, signed_distance, unsigned_distance, winding_number
 
 from .geometry import brute_force_distance, icosphere
 
@@ -83,3 +83,23 @@ def test_signs_shared_within_empty_balls_equal_direct_winding_numbers(shared_dat
     direct = winding_number(mesh, points) > 0.5
     shared = inside_mask(mesh, points, distance)
     assert np.mean(shared == direct) >= 0.9995
+
+
+def test_morton_order_makes_every_coarser_cell_one_run():
+    points = np.random.default_rng(5).uniform(-1.0, 1.0, (20_000, 3))
+    code = np.sort(_morton_code(points))
+    for cells in (8, 64, 1024):
+        coarse = code >> (3 * (MORTON_BITS - (cells.bit_length() - 1)))
+        starts = np.flatnonzero(np.r_[True, coarse[1:] != coarse[:-1]])
+        assert len(starts) == len(np.unique(coarse))  # no cell appears in two runs
+    cell = np.clip(((points[:1] + 1.0) * 512).astype(np.int64), 0, 1023)[0]
+    decoded = [sum(((int(_morton_code(points[:1])[0]) >> (3 * bit + 2 - axis)) & 1) << bit for bit in range(10)) for axis in range(3)]
+    assert decoded == list(cell)
+
+
+@pytest.mark.parametrize(("name", "expected"), [("shapes/airplane/psb_1173.obj", "_exact_winding_number"), ("cc0/bob.obj", "_fast_winding_number")])
+def test_long_slivers_choose_the_exact_winding_number(shared_data, name, expected):
+    """CAD slivers defeat the hierarchy; a smooth scan does not (both branches of the test above run)."""
+    mesh = orient_faces(normalized(shared_data / name))
+    points = sample_sdf_points(mesh, SamplingConfig(samples=30_000), np.random.default_rng(4))
+    assert _cheaper_winding_number(mesh, points, unsigned_distance(mesh, points)).func.__name__ == expected
