@@ -29,7 +29,8 @@ from model.fitting import FitSpec, fit_shape  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
 from model.samples import ShapeSamples  # noqa: E402
 from sdfrender.mesh_metrics import largest_vertex_gap  # noqa: E402
-from sdfrender.reconstruct import default_precision, experiment_dataset  # noqa: E402
+from model.field import default_precision  # noqa: E402
+from sdfrender.reconstruct import experiment_dataset  # noqa: E402
 
 
 def main() -> None:

@@ -17,6 +17,16 @@ from torch.nn.utils import parametrize
 from .network import AutoDecoder, SDFNetwork
 
 
+BF16_BATCH_MULTIPLE = 256  # bf16 batches are padded to a multiple of this many points: oneDNN builds
+# its AMX kernels for each new batch size (about 15 ms for the 8 x 512 network, measured), and a
+# sphere tracer's ray counts change every step; fp32 pays no such cost, so it is not padded
+
+
+def default_precision() -> str:
+    """bf16 where the CPU computes it natively (AVX-512 BF16 or AMX), else fp32."""
+    return "bf16" if torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported() else "fp32"
+
+
 class ShapeField:
     """Signed distance of one shape of an :class:`AutoDecoder`, in the unit-sphere frame."""
 
@@ -41,13 +51,24 @@ class ShapeField:
         model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False)
         return ShapeField(model.to(dtype), self.shape_index)
 
+    def in_chunks(self, points: torch.Tensor, chunk: int) -> torch.Tensor:
+        """``self(points)`` as float32, evaluated ``chunk`` points at a time (results do not depend
+        on the chunking); in bf16 each chunk is padded to a multiple of ``BF16_BATCH_MULTIPLE``."""
+        multiple = BF16_BATCH_MULTIPLE if self.dtype == torch.bfloat16 else 1
+        parts = []
+        for start in range(0, points.shape[0], chunk):
+            part = points[start:start + chunk]
+            padding = -part.shape[0] % multiple
+            values = self(torch.cat([part, part.new_zeros(padding, 3)]) if padding else part)
+            parts.append(values[:part.shape[0]].float())
+        return torch.cat(parts) if parts else points.new_zeros(0)
+
     def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
-        """SDF of many points without gradients, in chunks (results do not depend on the chunking)."""
+        """SDF of many points without gradients, in chunks."""
         device = next(self.model.parameters()).device
         with torch.no_grad(), parametrize.cached():  # weight norm computed once, not per chunk
-            parts = [self(torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=device))
-                     for start in range(0, len(points), chunk)]
-        return torch.cat(parts).float().cpu().numpy() if parts else np.zeros(0, np.float32)
+            values = self.in_chunks(torch.as_tensor(points, dtype=torch.float32, device=device), chunk)
+        return values.cpu().numpy()
 
     def meshing_sdf(self, precision: str, resolution: int, exact_voxels: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
         """A fast SDF for meshing at ``resolution``: the fp32 or bf16 inference copy; with bf16,

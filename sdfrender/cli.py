@@ -69,7 +69,9 @@ def train_command(args: argparse.Namespace) -> int:
 def reconstruct_command(args: argparse.Namespace) -> int:
     from model.fitting import FitSpec
 
-    from .reconstruct import default_precision, reconstruct
+    from model.field import default_precision
+
+    from .reconstruct import reconstruct
 
     precision = default_precision() if args.precision == "auto" else args.precision
     fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2, precision=precision)
@@ -86,6 +88,7 @@ def reconstruct_command(args: argparse.Namespace) -> int:
 def evaluate_command(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
     from .reconstruct import ReconstructionLayout
+    from .sdf_evaluators import resolve_evaluator
 
     if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
@@ -94,7 +97,8 @@ def evaluate_command(args: argparse.Namespace) -> int:
         if main(["reconstruct", str(args.experiment), "--split", args.split, *data,
                  *(["--quiet"] if args.quiet else [])]) not in (EXIT_OK, EXIT_FAILURES):
             return EXIT_USAGE
-    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
+    evaluator = resolve_evaluator(args.evaluator)
+    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=evaluator,
                       rig=args.rig, progress=not args.quiet)
     eval_folder = args.experiment / "eval"
     print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {eval_folder / 'metrics.json'}, "
@@ -116,8 +120,10 @@ def compare_command(args: argparse.Namespace) -> int:
 
 def regress_command(args: argparse.Namespace) -> int:
     from .regress import regress
+    from .sdf_evaluators import resolve_evaluator
 
-    result = regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet)
+    evaluator = resolve_evaluator(args.evaluator)
+    result = regress(args.experiment, args.update, args.shapes, evaluator, args.rig, progress=not args.quiet)
     for comparison in result.comparisons:
         if not comparison.passed:
             print(comparison.summary())
@@ -162,6 +168,7 @@ def render_command(args: argparse.Namespace) -> int:
     from .render import render_turntable
     from .render_backend import use_backend
     from .rigs import load_rig
+    from .sdf_evaluators import resolve_evaluator
 
     from .render import RenderError
 
@@ -169,7 +176,7 @@ def render_command(args: argparse.Namespace) -> int:
     if args.mesh is None and args.shape is None:
         raise RenderError("give --shape ID (a shape of --experiment, default: the shipped model) or --mesh PATH")
     use_backend(args.device)
-    evaluator = args.evaluator
+    evaluator = resolve_evaluator(args.evaluator)
     if args.mesh is not None:
         from .prepare import load_normalized
 
@@ -220,7 +227,9 @@ def slice_command(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .prepare import PrepareConfig
     from .render import DEFAULT_EVALUATOR
-    from .sdf_evaluators import EVALUATORS
+    from .sdf_evaluators import AUTO, EVALUATORS
+
+    evaluators = (AUTO, *EVALUATORS)
 
     parser = argparse.ArgumentParser(
         prog="sdfrender",
@@ -295,8 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--split", default="test", help="(default: test)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
-    evaluator.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
-                           help="SDF evaluator of the tracer, as for render (default: torch)")
+    evaluator.add_argument("--evaluator", choices=evaluators, default=DEFAULT_EVALUATOR,
+                           help=f"SDF evaluator of the tracer, as for render (default: {DEFAULT_EVALUATOR})")
     evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
     evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
     evaluator.set_defaults(run=evaluate_command)
@@ -323,8 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     guard.add_argument("--update", action="store_true", help="replace the references with this run's renders "
                        "(prints what changed)")
     guard.add_argument("--shapes", nargs="+", metavar="ID", help="training shapes to render (default: all)")
-    guard.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
-                       help=f"SDF evaluator of the tracer (default: {DEFAULT_EVALUATOR})")
+    guard.add_argument("--evaluator", choices=evaluators, default="torch",
+                       help="SDF evaluator of the tracer; references are kept per evaluator (default: torch, "
+                       "the same on every CPU)")
     guard.add_argument("--rig", default="regression", help="shipped rig name or rig JSON (default: regression)")
     guard.add_argument("--quiet", action="store_true", help="no progress bar")
     guard.set_defaults(run=regress_command)
@@ -356,9 +366,10 @@ def build_parser() -> argparse.ArgumentParser:
     renderer.add_argument("--rig", default="turntable", help="shipped rig name (turntable, evaluation) or rig JSON file (default: turntable)")
     renderer.add_argument("--frames", type=int, help="override the rig's frame count")
     renderer.add_argument("--resolution", type=int, help="override the rig's image size in pixels")
-    renderer.add_argument("--evaluator", choices=EVALUATORS, default=DEFAULT_EVALUATOR,
+    renderer.add_argument("--evaluator", choices=evaluators, default=DEFAULT_EVALUATOR,
                           help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
-                          "fp32, or torch marching in bf16 with fp32 near the surface (default: torch, the fastest here)")
+                          "fp32, or torch marching in bf16 with fp32 near the surface; auto: torch-bf16 where the CPU "
+                          "has AVX-512 BF16 or AMX, else torch (default: auto)")
     renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
     renderer.add_argument("--out", type=Path, help="output folder (default: EXP/renders/<shape>/<rig>, or renders/<mesh>/<rig>)")
     renderer.add_argument("--quiet", action="store_true", help="no progress bar")

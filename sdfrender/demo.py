@@ -52,6 +52,7 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
     from .prepare import PrepareConfig, prepare_dataset
     from .reconstruct import record_dataset, reconstruct
     from .render import DEFAULT_EVALUATOR
+    from .sdf_evaluators import resolve_evaluator
     from .render_backend import use_backend
     from .shipped_default import shipped_experiment
 
@@ -74,4 +75,4 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
         install_shipped(experiment)
     record_dataset(experiment, data, "train")
     reconstruct(experiment, "train", None, "learned", 256, None, progress=progress)
-    return evaluate(experiment, "train", images=True, evaluator=DEFAULT_EVALUATOR, progress=progress)
+    return evaluate(experiment, "train", images=True, evaluator=resolve_evaluator(DEFAULT_EVALUATOR), progress=progress)

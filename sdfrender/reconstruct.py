@@ -65,18 +65,13 @@ def experiment_dataset(experiment: Path, data: Path | None) -> DatasetLayout:
     return DatasetLayout(Path(json.loads(record.read_text())["data"]))
 
 
-def default_precision() -> str:
-    """bf16 where the CPU computes it natively (AVX-512 BF16 or AMX), else fp32."""
-    return "bf16" if torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported() else "fp32"
-
-
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
                 fit, original_frame: bool = False, progress: bool = True) -> dict:
     """Fit and mesh every shape of ``split``; return the manifest."""
     from tqdm import tqdm
 
     from model.checkpoint import load_trained
-    from model.field import ShapeField
+    from model.field import ShapeField, default_precision
     from model.fitting import fit_shape
     from model.meshing import extract_mesh
 

@@ -34,7 +34,7 @@ class RenderError(ValueError):
     """Nothing or something impossible to render, with a one-line message."""
 
 
-DEFAULT_EVALUATOR = "torch"  # the fastest in bench/render.py on this project's CPU (README, Benchmarks)
+DEFAULT_EVALUATOR = "auto"  # torch-bf16 where bf16 is native, else torch: the fastest in bench/render.py
 
 
 @dataclass

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 EVALUATORS = ("coopvec", "torch", "torch-bf16")
+AUTO = "auto"  # torch-bf16 where the CPU computes bf16 natively, else torch (the faster here: README, Benchmarks)
 
 
 class AnalyticSphere:
@@ -74,12 +75,8 @@ class TorchEvaluator:
         self.name = "torch-bf16" if self.march_bf16 else "torch"
         self._differentiable = dr.wrap(source="drjit", target="torch")(self._sdf_with_graph)
 
-    def _sdf(self, field, points: torch.Tensor) -> torch.Tensor:
-        parts = [field(points[start:start + self.chunk]).float() for start in range(0, points.shape[0], self.chunk)]
-        return torch.cat(parts) if parts else points.new_zeros(0)
-
     def _sdf_with_graph(self, points: torch.Tensor) -> torch.Tensor:
-        return self._sdf(self.precise_field, points.T)
+        return self.precise_field.in_chunks(points.T, self.chunk)
 
     def __call__(self, points, precise: bool = True):
         import mitsuba as mi
@@ -88,7 +85,8 @@ class TorchEvaluator:
             return mi.Float(self._differentiable(points).array)
         dr.eval(points)
         with torch.no_grad():
-            values = self._sdf(self.precise_field if precise else self.march_field, points.torch().T.contiguous())
+            field = self.precise_field if precise else self.march_field
+            values = field.in_chunks(points.torch().T.contiguous(), self.chunk)
         return mi.Float(values)
 
 
@@ -109,6 +107,15 @@ class CoopVecEvaluator:
     def __call__(self, points, precise: bool = True):
         network = self._training if dr.grad_enabled(points) else self._inference
         return network(points)
+
+
+def resolve_evaluator(name: str) -> str:
+    """``name``, with ``auto`` replaced by the evaluator it stands for on this machine."""
+    from model.field import default_precision
+
+    if name != AUTO:
+        return name
+    return "torch-bf16" if default_precision() == "bf16" else "torch"
 
 
 def make_evaluator(name: str, field):

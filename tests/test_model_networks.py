@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model.encoding import PositionalEncoding
-from model.field import ShapeField
+from model.field import BF16_BATCH_MULTIPLE, ShapeField
 from model.network import AutoDecoder
 from model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
 
@@ -147,3 +147,18 @@ def test_fast_dropout_drops_the_given_fraction_and_scales_the_rest(dtype):
     assert torch.all(y[kept] == torch.tensor(256 / 205, dtype=dtype))
     assert torch.equal(x.grad, y.detach())  # d(x * keep * scale)/dx = keep * scale
     assert dropout.eval()(x) is x
+
+
+@pytest.mark.parametrize(("dtype", "multiple"), [(torch.bfloat16, BF16_BATCH_MULTIPLE), (torch.float32, 1)])
+def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(dtype, multiple):
+    field = ShapeField(build("self_pe"), 1).for_inference(dtype)
+    sizes = []
+    hook = field.model.network.register_forward_pre_hook(lambda module, inputs: sizes.append(inputs[1].shape[-2]))
+    batch = points(1000)
+    with torch.no_grad():
+        chunked = field.in_chunks(batch, 300)
+        one_by_one = torch.cat([field(batch[i:i + 1]).float() for i in range(0, 1000, 97)])
+    hook.remove()
+    assert chunked.shape == (1000,) and chunked.dtype == torch.float32
+    assert sizes[:4] == [-(-n // multiple) * multiple for n in (300, 300, 300, 100)]
+    assert torch.allclose(chunked[::97], one_by_one, atol=1e-2 if dtype == torch.bfloat16 else 1e-6)

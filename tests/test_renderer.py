@@ -267,3 +267,14 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "did you mean cc0/spot" in capsys.readouterr().err
     assert main(["render", "--shape", "cc0/spot", "--resolution", "2", "--out", str(tmp_path / "y")]) == 2
     assert "resolution must be an integer" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("precision", "expected"), [("bf16", "torch-bf16"), ("fp32", "torch")])
+def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_computes_it_natively(monkeypatch, precision, expected):
+    import model.field
+
+    from sdfrender.sdf_evaluators import resolve_evaluator
+
+    monkeypatch.setattr(model.field, "default_precision", lambda: precision)
+    assert resolve_evaluator("auto") == expected
+    assert resolve_evaluator("coopvec") == "coopvec"
