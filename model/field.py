@@ -18,7 +18,7 @@ from .network import AutoDecoder, SDFNetwork
 
 
 BF16_BATCH_MULTIPLE = 256  # bf16 batches are padded to a multiple of this many points: oneDNN builds
-# its AMX kernels for each new batch size (about 15 ms for the 8 x 512 network, measured), and a
+# its AMX kernels for each new batch size (about 17 ms for the 8 x 512 network, measured), and a
 # sphere tracer's ray counts change every step; fp32 pays no such cost, so it is not padded
 
 
@@ -52,8 +52,9 @@ class ShapeField:
         return ShapeField(model.to(dtype), self.shape_index)
 
     def in_chunks(self, points: torch.Tensor, chunk: int) -> torch.Tensor:
-        """``self(points)`` as float32, evaluated ``chunk`` points at a time (results do not depend
-        on the chunking); in bf16 each chunk is padded to a multiple of ``BF16_BATCH_MULTIPLE``."""
+        """``self(points)`` as float32, evaluated ``chunk`` points at a time; in bf16 each chunk is
+        padded to a multiple of ``BF16_BATCH_MULTIPLE``. fp32 results do not depend on the chunking;
+        bf16 ones may differ by a rounding step between batch sizes."""
         multiple = BF16_BATCH_MULTIPLE if self.dtype == torch.bfloat16 else 1
         parts = []
         for start in range(0, points.shape[0], chunk):

@@ -52,8 +52,8 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
     from .prepare import PrepareConfig, prepare_dataset
     from .reconstruct import record_dataset, reconstruct
     from .render import DEFAULT_EVALUATOR
-    from .sdf_evaluators import resolve_evaluator
     from .render_backend import use_backend
+    from .sdf_evaluators import resolve_evaluator
     from .shipped_default import shipped_experiment
 
     use_backend("auto")

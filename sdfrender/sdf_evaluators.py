@@ -10,8 +10,11 @@ hits and computes normals with ``precise=True``.
   (:mod:`sdfrender.coopvec_network`), no torch at render time.
 - ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
-- ``torch-bf16``: the same, marching under bf16 autocast (AMX on this CPU),
+- ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX on this CPU),
   with fp32 refinement and normals.
+
+``auto`` (:func:`resolve_evaluator`) stands for torch-bf16 where the CPU
+computes bf16 natively and for torch elsewhere.
 """
 
 from __future__ import annotations
