@@ -180,11 +180,10 @@ def _morton_code(points: np.ndarray) -> np.ndarray:
     return code
 
 
-def _in_spatial_order(query, points: np.ndarray, cells: int = 64) -> np.ndarray:
-    """``query(points)``, asked with nearby points next to each other (25-40% faster tree walks)."""
+def _in_spatial_order(query, points: np.ndarray) -> np.ndarray:
+    """``query(points)``, asked in Morton order, nearby points next to each other (25-40% faster tree walks)."""
     points = np.asarray(points, dtype=np.float64)
-    cell = np.clip(((points + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
-    order = np.argsort(np.ravel_multi_index(cell.T, (cells,) * 3), kind="stable")
+    order = np.argsort(_morton_code(points), kind="stable")
     result = np.empty(len(points))
     result[order] = query(np.ascontiguousarray(points[order]))
     return result
