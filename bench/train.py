@@ -3,18 +3,20 @@
 All figures come from this run: the GEMM peak is a large square matmul in each
 precision; a model's FLOP/s are the matmul FLOPs of one training step
 (forward + backward, counted by torch's FlopCounterMode) times steps per
-second; "of peak" divides by the GEMM peak of the same precision. A training
+second at the median step time (fp32 and bf16 steps alternate, so both see the
+same machine load); "of peak" divides by the GEMM peak of the same precision. A training
 step is the real one of `sdfrender train` (autocast for bf16, clamped L1,
-code regularizer, Adam). Then a quality check: the CPU-size DeepSDF trained
-for --epochs on 8 synthetic shapes in fp32 and in bf16 from the same seed,
-final losses compared.
+code regularizer, Adam). Then a quality check: a model (--quality-spec, the
+CPU-size DeepSDF by default) trained for --epochs on 8 synthetic shapes in fp32
+and in bf16 from the same seed, final losses compared.
 
-    python bench/train.py [--steps 10] [--epochs 60]
+    python bench/train.py [--steps 10] [--epochs 60] [--quality-spec deepsdf-cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -57,24 +59,34 @@ def training_step(model, optimizer, points, sdf, index, precision):
     optimizer.step()
 
 
-def throughput(name: str, precision: str, steps: int) -> tuple[float, float]:
-    """(samples per second, matmul FLOP per second) of training steps."""
+def throughputs(name: str, steps: int) -> dict[str, tuple[float, float]]:
+    """Per precision, (samples per second, matmul FLOP per second) of training steps.
+
+    The fp32 and bf16 steps alternate and each precision's median step time is
+    used, so that the ratio of the two is measured under the same machine load."""
     spec = resolve_spec(name)
-    torch.manual_seed(0)
-    model = AutoDecoder.build(spec.network, spec.training, SCENES).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     points = torch.rand(SCENES, SAMPLES_PER_SCENE, 3) * 2 - 1
     sdf = points.norm(dim=-1) - 0.5
     index = torch.arange(SCENES)
-    counter = FlopCounterMode(display=False)
-    with counter:
-        training_step(model, optimizer, points, sdf, index, precision)
-    training_step(model, optimizer, points, sdf, index, precision)
-    start = time.perf_counter()
+    runs, flops, times = {}, {}, {precision: [] for precision in DTYPES}
+    for precision in DTYPES:
+        torch.manual_seed(0)
+        model = AutoDecoder.build(spec.network, spec.training, SCENES).train()
+        runs[precision] = (model, torch.optim.Adam(model.parameters(), lr=1e-4))
+        counter = FlopCounterMode(display=False)
+        with counter:
+            training_step(*runs[precision], points, sdf, index, precision)
+        flops[precision] = counter.get_total_flops()
+        training_step(*runs[precision], points, sdf, index, precision)
     for _ in range(steps):
-        training_step(model, optimizer, points, sdf, index, precision)
-    per_step = (time.perf_counter() - start) / steps
-    return SCENES * SAMPLES_PER_SCENE / per_step, counter.get_total_flops() / per_step
+        for precision in DTYPES:
+            start = time.perf_counter()
+            training_step(*runs[precision], points, sdf, index, precision)
+            times[precision].append(time.perf_counter() - start)
+    return {
+        precision: (SCENES * SAMPLES_PER_SCENE / statistics.median(times[precision]), flops[precision] / statistics.median(times[precision]))
+        for precision in DTYPES
+    }
 
 
 def synthetic_samples(count: int) -> ShapeSamples:
@@ -96,8 +108,8 @@ def synthetic_samples(count: int) -> ShapeSamples:
     return ShapeSamples(ids, positive, negative)
 
 
-def final_loss(precision: str, epochs: int) -> tuple[float, float]:
-    spec = resolve_spec("deepsdf-cpu")
+def final_loss(spec_name: str, precision: str, epochs: int) -> tuple[float, float]:
+    spec = resolve_spec(spec_name)
     samples = synthetic_samples(8)
     with tempfile.TemporaryDirectory() as experiment:
         start = time.perf_counter()
@@ -110,6 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--epochs", type=int, default=60)
+    parser.add_argument("--quality-spec", default="deepsdf-cpu", help="the model of the fp32/bf16 quality check")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {SCENES} x {SAMPLES_PER_SCENE} samples per step")
     peaks = {precision: gemm_peak(dtype) for precision, dtype in DTYPES.items()}
@@ -117,14 +130,13 @@ def main() -> None:
         print(f"GEMM peak {precision}: {peak / 1e9:.0f} GFLOP/s")
     print(f"{'model':<22}{'precision':>10}{'samples/s':>12}{'GFLOP/s':>10}{'of peak':>9}{'bf16/fp32':>11}")
     for name in MODELS:
-        rates = {}
-        for precision in DTYPES:
-            rates[precision], flops = throughput(name, precision, args.steps)
-            ratio = f"{rates['bf16'] / rates['fp32']:.2f}x" if precision == "bf16" else ""
-            print(f"{name:<22}{precision:>10}{rates[precision]:>12.0f}{flops / 1e9:>10.0f}{flops / peaks[precision]:>9.0%}{ratio:>11}", flush=True)
-    print(f"quality: deepsdf-cpu, 8 synthetic shapes, {args.epochs} epochs, same seed")
-    fp32_loss, fp32_seconds = final_loss("fp32", args.epochs)
-    bf16_loss, bf16_seconds = final_loss("bf16", args.epochs)
+        rates = throughputs(name, args.steps)
+        for precision, (samples, flops) in rates.items():
+            ratio = f"{samples / rates['fp32'][0]:.2f}x" if precision == "bf16" else ""
+            print(f"{name:<22}{precision:>10}{samples:>12.0f}{flops / 1e9:>10.0f}{flops / peaks[precision]:>9.0%}{ratio:>11}", flush=True)
+    print(f"quality: {args.quality_spec}, 8 synthetic shapes, {args.epochs} epochs, same seed")
+    fp32_loss, fp32_seconds = final_loss(args.quality_spec, "fp32", args.epochs)
+    bf16_loss, bf16_seconds = final_loss(args.quality_spec, "bf16", args.epochs)
     print(f"  final clamped-L1 loss fp32 {fp32_loss:.5f} ({fp32_seconds:.0f} s), bf16 {bf16_loss:.5f} ({bf16_seconds:.0f} s): "
           f"bf16 is {bf16_loss / fp32_loss - 1:+.1%} vs fp32")
 

@@ -3,8 +3,10 @@
 Fully connected layers with ReLU, the input re-concatenated before each
 ``latent_in`` layer (the layer before it outputs its width minus the input
 width, so widths stay constant), weight norm and dropout on hidden layers,
-a plain linear output layer and tanh. With input 259 (latent 256 + xyz),
-8 x 512 and latent_in (4,) it has 1,843,195 parameters.
+a plain linear output layer and tanh. Dropout's 1/(1-p) scaling is applied
+to the weights that read a dropped-out layer (``ReluDropout``). With input
+259 (latent 256 + xyz), 8 x 512 and latent_in (4,) it has 1,843,195
+parameters.
 
 The input arrives in parts (the code, the encoded point) whose
 concatenation is the published input. In the layers that read it, the parts
@@ -20,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
-from .dropout import FastDropout
+from .dropout import ReluDropout
 
 
 class DeepSDFDecoder(nn.Module):
@@ -34,7 +36,7 @@ class DeepSDFDecoder(nn.Module):
             layer = nn.Linear(widths[index], out_size)
             hidden_layer = index < len(widths) - 2
             self.layers.append(weight_norm(layer) if use_weight_norm and hidden_layer else layer)
-        self.dropout = FastDropout(dropout)
+        self.relu_dropout = ReluDropout(dropout)
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
         """The input's parts (each (..., 1 or P, width), broadcast over the points) -> sdf (..., P)."""
@@ -42,28 +44,40 @@ class DeepSDFDecoder(nn.Module):
         last = len(self.layers) - 1
         for index, layer in enumerate(self.layers):
             if index == 0:
-                x = _joined_linear(layer, inputs)
-            elif index in self.latent_in:
-                x = _joined_linear(layer, [x, *inputs])
+                x = _joined_linear(layer.weight, layer.bias, inputs)
             else:
-                x = layer(x)
+                # the previous layer's dropout left its 1/(1-p) scaling to the columns that read it
+                weight = _scale_columns(layer.weight, x.shape[-1], self.relu_dropout.output_scale)
+                parts = [x, *inputs] if index in self.latent_in else [x]
+                x = _joined_linear(weight, layer.bias, parts)
             if index < last:
-                x = self.dropout(torch.relu(x))
+                x = self.relu_dropout(x)
         return torch.tanh(x)[..., 0]
 
 
-def _joined_linear(layer: nn.Linear, parts: list[torch.Tensor]) -> torch.Tensor:
-    """layer(cat(parts)) for parts (B, P or 1, width): the parts given per point share one
-    matmul; a part given once per shape (B, 1, width) joins the bias, added inside the matmul."""
+def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:
+    """weight with its first ``columns`` input columns multiplied by scale."""
+    if scale == 1.0:
+        return weight
+    if columns == weight.shape[1]:
+        return weight * scale
+    return torch.cat([weight[:, :columns] * scale, weight[:, columns:]], dim=1)
+
+
+def _joined_linear(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> torch.Tensor:
+    """linear(cat(parts), weight, bias) for parts (B, P or 1, width): the parts given per point
+    share one matmul; a part given once per shape (B, 1, width) joins the bias, added inside the matmul."""
     points = max(part.shape[-2] for part in parts)
-    weights = layer.weight.split([part.shape[-1] for part in parts], dim=1)
-    shared = [(part, weight) for part, weight in zip(parts, weights) if part.shape[-2] < points]
-    varying = [(part, weight) for part, weight in zip(parts, weights) if part.shape[-2] == points]
-    inputs = torch.cat([part for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
-    weight = torch.cat([weight for _, weight in varying], dim=1)
+    columns = weight.split([part.shape[-1] for part in parts], dim=1)
+    shared = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] < points]
+    varying = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
+    # joined in the narrowest dtype among them (bf16 under autocast), which the matmul computes in anyway
+    dtype = min((part.dtype for part, _ in varying), key=lambda dtype: torch.finfo(dtype).bits)
+    inputs = torch.cat([part.to(dtype) for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
+    varying_weight = torch.cat([part_weight for _, part_weight in varying], dim=1) if len(varying) > 1 else varying[0][1]
     if not shared:
-        return F.linear(inputs, weight, layer.bias)
+        return F.linear(inputs, varying_weight, bias)
     # the per-shape term in the weights' precision (under bf16 autocast a matmul would round it
     # before it joins the bias); it is B x width products, not B x P
-    bias = layer.bias + sum((part[..., None, :] * weight).sum(dim=-1) for part, weight in shared)
-    return torch.baddbmm(bias, inputs, weight.t().expand(len(inputs), -1, -1))
+    shape_bias = bias + sum((part[..., None, :] * part_weight).sum(dim=-1) for part, part_weight in shared)
+    return torch.baddbmm(shape_bias, inputs, varying_weight.t().expand(len(inputs), -1, -1))

@@ -134,19 +134,53 @@ def test_exported_weights_reproduce_the_decoder():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_fast_dropout_drops_the_given_fraction_and_scales_the_rest(dtype):
-    from model.dropout import FastDropout
+def test_relu_dropout_drops_the_given_fraction_and_leaves_the_scale_to_the_next_layer(dtype):
+    from model.dropout import ReluDropout
 
-    dropout = FastDropout(0.2)
-    x = torch.ones(256, 1024, dtype=dtype, requires_grad=True)
-    y = dropout.train()(x)
+    relu_dropout = ReluDropout(0.2)
+    x = torch.randn(256, 1024, dtype=dtype, requires_grad=True)
+    y = relu_dropout.train()(x)
     y.sum().backward()
     kept = y != 0
     assert y.dtype == dtype
-    assert abs(kept.float().mean().item() - (1 - 51 / 256)) < 0.005  # 0.2 is rounded to 51/256
-    assert torch.all(y[kept] == torch.tensor(256 / 205, dtype=dtype))
-    assert torch.equal(x.grad, y.detach())  # d(x * keep * scale)/dx = keep * scale
-    assert dropout.eval()(x) is x
+    assert abs(kept.float().sum().item() / (x > 0).sum().item() - (1 - 51 / 256)) < 0.005  # 0.2 -> 51/256
+    assert torch.equal(y[kept], x[kept]) and torch.all(x[kept] > 0)
+    assert torch.equal(x.grad, kept.to(dtype))  # d(relu(x) * keep)/dx
+    assert relu_dropout.output_scale == 256 / 205
+    assert relu_dropout.eval().output_scale == 1.0
+    assert torch.equal(relu_dropout(x), torch.relu(x))
+
+
+def test_decoder_with_dropout_matches_the_usual_formulation():
+    """The 1/(1-p) scale folded into the next layer's weights gives the values and gradients of
+    relu -> dropout -> scale -> linear (the same masks, drawn again from the same seed)."""
+    model = build("pe", dropout=0.2).train()
+    decoder = model.network.decoder
+    codes = torch.randn(3, 1, 32)
+    features = model.network.encoding(points(3 * 50).view(3, 50, 3))
+
+    torch.manual_seed(7)
+    folded = decoder([codes, features])
+    folded.square().sum().backward()
+    folded_grads = [parameter.grad.clone() for parameter in decoder.parameters()]
+    decoder.zero_grad()
+
+    torch.manual_seed(7)
+    inputs = torch.cat([codes.expand(-1, 50, -1), features], dim=-1)
+    h = inputs
+    for index, layer in enumerate(decoder.layers):
+        if index in decoder.latent_in:
+            h = torch.cat([h, inputs], dim=-1)
+        h = layer(h)
+        if index < len(decoder.layers) - 1:
+            h = decoder.relu_dropout(h) * decoder.relu_dropout.scale
+    usual = torch.tanh(h)[..., 0]
+    usual.square().sum().backward()
+
+    assert torch.allclose(folded, usual, atol=1e-6)
+    assert (folded != model.eval().network.decoder([codes, features])).any()  # dropout did something
+    for folded_grad, parameter in zip(folded_grads, decoder.parameters()):
+        assert torch.allclose(folded_grad, parameter.grad, atol=1e-5)
 
 
 @pytest.mark.parametrize(("dtype", "multiple"), [(torch.bfloat16, BF16_BATCH_MULTIPLE), (torch.float32, 1)])
