@@ -37,7 +37,7 @@ from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
 from sdfrender.sdf_evaluators import EVALUATORS, evaluate_numpy, make_evaluator  # noqa: E402
-from sdfrender.sphere_tracer import trace  # noqa: E402
+from sdfrender.sphere_tracer import TraceSettings, trace  # noqa: E402
 
 
 def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torch.Tensor,
@@ -126,6 +126,9 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         ms = median_ms(seconds)
         amortized = ms + 1000 * grid_seconds / 24
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
+        if getattr(evaluator, "march_error", 0.0):
+            band = max(TraceSettings().precise_band, TraceSettings().band_over_error * evaluator.march_error)
+            print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, precise band {band:.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
 

@@ -11,7 +11,8 @@ hits and computes normals with ``precise=True``.
 - ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
 - ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX on this CPU),
-  with fp32 refinement and normals.
+  with fp32 refinement and normals; it measures its largest bf16 error near
+  the surface (``march_error``), which widens the tracer's precise band if need be.
 
 ``auto`` (:func:`resolve_evaluator`) stands for torch-bf16 where the CPU
 computes bf16 natively and for torch elsewhere.
@@ -75,6 +76,7 @@ class TorchEvaluator:
         self.march_bf16 = march_precision == "bf16"
         self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
         self.march_is_precise = not self.march_bf16
+        self.march_error = largest_march_error(self.precise_field, self.march_field) if self.march_bf16 else 0.0
         self.name = "torch-bf16" if self.march_bf16 else "torch"
         self._differentiable = dr.wrap(source="drjit", target="torch")(self._sdf_with_graph)
 
@@ -110,6 +112,17 @@ class CoopVecEvaluator:
     def __call__(self, points, precise: bool = True):
         network = self._training if dr.grad_enabled(points) else self._inference
         return network(points)
+
+
+def largest_march_error(precise_field, march_field, count: int = 65536, near: float = 0.05) -> float:
+    """The largest |march - precise| SDF difference over ``count`` seeded random points of
+    [-1, 1]^3 whose marching value lies within ``near`` of zero."""
+    points = torch.rand(count, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    with torch.no_grad():
+        points = points[march_field.in_chunks(points, 4096).abs() < near]
+        if len(points) == 0:
+            return 0.0
+        return float((march_field.in_chunks(points, 4096) - precise_field.in_chunks(points, 4096)).abs().max())
 
 
 def resolve_evaluator(name: str) -> str:

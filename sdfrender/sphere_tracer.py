@@ -38,9 +38,12 @@ compacted with ``dr.compress``):
 
 Depth is the ray distance from the ray origin (Mitsuba's near plane), as in
 Mitsuba's ``aov`` depth, so images line up with the ground truth. With an
-evaluator whose marching is imprecise (bf16), every marching value below
-``precise_band`` is evaluated again precisely, so hits, refinement and
-normals are decided in fp32 and only the steps far from the surface are cheap.
+evaluator whose marching is imprecise (bf16), every marching value below the
+precise band is evaluated again precisely, so hits, refinement and normals
+are decided in fp32 and only the steps far from the surface are cheap. The
+band is ``precise_band`` or ``band_over_error`` times the largest marching
+error the evaluator measured on its field (``march_error``), whichever is
+wider: beyond it a value's sign cannot be wrong.
 """
 
 from __future__ import annotations
@@ -65,8 +68,9 @@ class TraceSettings:
     refine_steps: int = 4
     refine_tolerance: float = 2e-5  # refinement stops where |f| is below this; a Newton step finishes
     # (tight enough that evaluators of different marching precision end at the same points)
-    precise_band: float = 5e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
+    precise_band: float = 3e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
     # the largest bf16 error near the surface measured on trained DeepSDFs was 1.6e-3 (bench/render.py prints it)
+    band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
 
 
 @dataclass
@@ -114,6 +118,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     hit = dr.zeros(mi.Bool, count)
     hit_t, hit_f, hit_t_before, hit_f_before = (dr.zeros(Float, count) for _ in range(4))
     evaluations = 0
+    band = max(settings.precise_band, settings.band_over_error * getattr(evaluator, "march_error", 0.0))
     for _ in range(settings.max_steps):  # 2.-3. march the still active rays
         if dr.width(ray) == 0:
             break
@@ -132,7 +137,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         f = evaluator(points, False)
         evaluations += dr.width(ray)
         if not evaluator.march_is_precise:  # near the surface the march's own precision decides nothing
-            near = dr.compress(f < settings.precise_band)
+            near = dr.compress(f < band)
             if dr.width(near):
                 dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
                 evaluations += dr.width(near)

@@ -88,6 +88,36 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
     assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
+def test_the_precise_band_widens_with_the_evaluators_measured_march_error():
+    """Imprecise marching values are evaluated again below max(precise_band, band_over_error * march_error)."""
+    import drjit as dr
+
+    from sdfrender.sdf_evaluators import AnalyticSphere
+
+    class ImpreciseSphere(AnalyticSphere):
+        march_is_precise = False
+
+        def __init__(self, march_error: float):
+            super().__init__(RADIUS, CENTRE)
+            self.march_error, self.precise_values = march_error, []
+
+        def __call__(self, points, precise: bool = True):
+            values = super().__call__(points, precise)
+            if precise and not dr.grad_enabled(points):
+                self.precise_values.append(np.array(values))
+            return values
+
+    rig = load_rig("turntable").with_overrides(resolution=64)
+    images = []
+    for march_error, band in ((0.0, 3e-3), (0.02, 0.04)):
+        sphere = ImpreciseSphere(march_error)
+        result = trace_view(sphere, rig, 0, precise_band=3e-3, band_over_error=2.0, refine_steps=0)
+        values = np.concatenate(sphere.precise_values)
+        assert values.max() < band and values.max() > 0.5 * band  # re-evaluated up to the band, and no further
+        images.append(result.image)
+    assert np.array_equal(images[0].hit, images[1].hit)
+
+
 def test_the_tracer_runs_drjit_on_the_threads_the_evaluator_asks_for_and_restores_them():
     import drjit as dr
 

@@ -56,3 +56,21 @@ def test_every_evaluator_gives_the_same_images(renders, name):
         depth_error = np.abs(reference.depth[both] - image.depth[both])
         assert (depth_error > 1e-3).mean() <= 0.001 and depth_error.max() < 5e-3
         assert np.percentile(normal_angles_deg(reference.normals[both], image.normals[both]), 99) < 0.5
+
+
+def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
+    import torch
+
+    from sdfrender.sdf_evaluators import make_evaluator
+    from sdfrender.sphere_tracer import TraceSettings
+
+    assert make_evaluator("torch", spot).march_error == 0.0
+    evaluator = make_evaluator("torch-bf16", spot)
+    assert evaluator.march_error > 0
+    points = torch.rand(200000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    with torch.no_grad():
+        fp32 = evaluator.precise_field.in_chunks(points, 4096)
+        bf16 = evaluator.march_field.in_chunks(points, 4096)
+    near = fp32.abs() < 0.05
+    assert near.sum() > 1000
+    assert (bf16 - fp32)[near].abs().max() < TraceSettings().band_over_error * evaluator.march_error
