@@ -6,13 +6,15 @@ first training shape, over --frames views of the turntable rig, in one run:
   (rays clipped to the unit sphere, step = f, hit at f < 1e-3, 128 steps,
   active rays compacted, normals by autograd), fp32;
 - sdfrender's tracer with each evaluator (coopvec, torch, torch-bf16), with
-  empty-space skipping; the grid's one-off cost per shape is printed apart
-  and amortized over a 24-frame turntable;
+  empty-space skipping, a frame per trace and (as `sdfrender render` does)
+  FRAMES_PER_TRACE frames per trace (mean ms per frame; the two alternate,
+  twice, and the gain is against the mean of single frames); the grid's one-off
+  cost per shape is printed apart and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Also the largest bf16-vs-fp32 SDF difference near the surface (what the
 tracer's precise band must exceed). Medians over frames.
 
-    python bench/render.py EXP [EXP ...] [--frames 3] [--resolution 256] [--skip-coopvec]
+    python bench/render.py EXP [EXP ...] [--frames 4] [--resolution 256] [--skip-coopvec]
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
 from sdfrender.sdf_evaluators import EVALUATORS, evaluate_numpy, make_evaluator  # noqa: E402
-from sdfrender.sphere_tracer import TraceSettings, trace  # noqa: E402
+from sdfrender.render import FRAMES_PER_TRACE  # noqa: E402
+from sdfrender.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
 
 
 def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torch.Tensor,
@@ -117,15 +120,25 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
         grid_seconds = time.perf_counter() - start
         trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, empty_space=grid)  # compile / warm up
-        seconds, evaluations = [], []
-        for _, origins, directions in views:
-            start = time.perf_counter()
-            result = trace(origins, directions, evaluator, (rig.resolution,) * 2, empty_space=grid)
-            seconds.append(time.perf_counter() - start)
-            evaluations.append(result.evaluations / pixels)
+        seconds, evaluations, together_seconds = [], [], []
+        for _ in range(2):  # one frame per trace and FRAMES_PER_TRACE per trace alternate, twice
+            for _, origins, directions in views:
+                start = time.perf_counter()
+                result = trace(origins, directions, evaluator, (rig.resolution,) * 2, empty_space=grid)
+                seconds.append(time.perf_counter() - start)
+                evaluations.append(result.evaluations / pixels)
+            start, together = time.perf_counter(), 0
+            for first in range(0, len(views), FRAMES_PER_TRACE):
+                group = [(origins, directions) for _, origins, directions in views[first:first + FRAMES_PER_TRACE]]
+                together += trace_views(group, evaluator, (rig.resolution,) * 2, empty_space=grid)[1]
+            together_seconds.append((time.perf_counter() - start) / len(views))
         ms = median_ms(seconds)
         amortized = ms + 1000 * grid_seconds / 24
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
+        ms_together = median_ms(together_seconds)
+        label = f"  {min(FRAMES_PER_TRACE, len(views))} frames per trace"
+        print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
+              f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         if getattr(evaluator, "march_error", 0.0):
             band = max(TraceSettings().precise_band, TraceSettings().band_over_error * evaluator.march_error)
             print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, precise band {band:.2e}")
@@ -146,7 +159,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiments", type=Path, nargs="+")
-    parser.add_argument("--frames", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=4)
     parser.add_argument("--resolution", type=int, default=256)
     parser.add_argument("--skip-coopvec", action="store_true", help="leave out the (slow) cooperative-vector evaluator")
     args = parser.parse_args()

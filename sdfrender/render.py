@@ -8,7 +8,8 @@ For every frame of the rig, in ``OUT/frames/<frame>/``:
 scale 30 degrees; magenta: a hit in one image only). ``OUT/turntable.gif``
 shows GT, neural and the normal error side by side; ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
-metrics (:mod:`sdfrender.image_metrics`).
+metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
+at a time, so a frame's neural seconds and evaluations are its group's share.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ class RenderError(ValueError):
 
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where bf16 is native, else torch: the fastest in bench/render.py
+# frames traced in one wavefront (ShapeRenderer.views): paper-size bf16 frames 1.19-1.30x faster with 4
+# than one at a time, the same images (README, Benchmarks)
+FRAMES_PER_TRACE = 4
 
 
 @dataclass
@@ -76,26 +80,32 @@ class ShapeRenderer:
                 warnings.warn("the SDF has no surface inside the unit sphere: neural images will be empty", stacklevel=2)
 
     def view(self, frame: int) -> ViewRender:
+        return self.views([frame])[0]
+
+    def views(self, frames: list[int]) -> list[ViewRender]:
+        """The given frames, their neural images traced together in one wavefront: the last few rays
+        of every frame then share the network's calls (small calls run far below its large-batch
+        speed). Each view's neural seconds and evaluations are the group's, shared equally."""
         import mitsuba as mi
 
         from .mesh_render import render_mesh
         from .rigs import pixel_centre_rays
-        from .sphere_tracer import trace
+        from .sphere_tracer import trace_views
 
-        sensor_dict = self.rig.sensor_dict(frame)
-        sensor = mi.load_dict(sensor_dict)
-        origins, directions = pixel_centre_rays(sensor)
-        size = (self.rig.resolution, self.rig.resolution)
-        neural = gt = None
-        evaluations, start = 0, time.perf_counter()
+        sensor_dicts = [self.rig.sensor_dict(frame) for frame in frames]
+        rays = [pixel_centre_rays(mi.load_dict(sensor_dict)) for sensor_dict in sensor_dicts]
+        size = self.rig.resolution
+        neural, evaluations, start = [None] * len(frames), 0, time.perf_counter()
         if self.evaluator is not None:
-            result = trace(origins, directions, self.evaluator, size, empty_space=self.grid)
-            neural, evaluations = result.image, result.evaluations
-        neural_done = time.perf_counter()
-        if self.gt_shape is not None:
-            gt = render_mesh(self.gt_shape, sensor_dict)
-        directions = np.array(directions, np.float32).T.reshape(*size, 3)
-        return ViewRender(neural, gt, directions, neural_done - start, time.perf_counter() - neural_done, evaluations)
+            neural, evaluations = trace_views(rays, self.evaluator, (size, size), empty_space=self.grid)
+        neural_seconds = time.perf_counter() - start
+        views = []
+        for sensor_dict, (_, directions), image in zip(sensor_dicts, rays, neural):
+            gt_start = time.perf_counter()
+            gt = render_mesh(self.gt_shape, sensor_dict) if self.gt_shape is not None else None
+            views.append(ViewRender(image, gt, np.array(directions, np.float32).T.reshape(size, size, 3),
+                                    neural_seconds / len(frames), time.perf_counter() - gt_start, evaluations // len(frames)))
+        return views
 
 
 def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
@@ -127,6 +137,13 @@ def turntable_frame(view: ViewRender, folder: Path) -> np.ndarray:
     return np.concatenate([iio.imread(folder / f"{name}.png")[..., :3] for name in names], axis=1)
 
 
+def _grouped_views(renderer: ShapeRenderer, count: int):
+    """(frame, view) for frames 0 .. count - 1, traced FRAMES_PER_TRACE at a time."""
+    for first in range(0, count, FRAMES_PER_TRACE):
+        group = list(range(first, min(first + FRAMES_PER_TRACE, count)))
+        yield from zip(group, renderer.views(group))
+
+
 def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
                      label: str = "", smooth_gt: bool = False, progress: bool = True) -> dict:
     """Render every frame of ``rig`` into ``out``; return (and write) ``render.json``."""
@@ -136,8 +153,9 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
 
     renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt)
     frames, gif = [], []
-    for frame in tqdm(range(rig.frames), desc=f"render {label}".strip(), unit="frame", disable=not progress, file=sys.stderr):
-        view = renderer.view(frame)
+    bar = tqdm(total=rig.frames, desc=f"render {label}".strip(), unit="frame", disable=not progress, file=sys.stderr)
+    for frame, view in _grouped_views(renderer, rig.frames):
+        bar.update()
         folder = out / "frames" / f"{frame:03d}"
         metrics = write_view(folder, view, rig)
         gif.append(turntable_frame(view, folder))
@@ -146,6 +164,7 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
                        "sdf_evaluations": view.evaluations,
                        "neural_pixels_hit": int(view.neural.hit.sum()) if view.neural is not None else None,
                        "gt_pixels_hit": int(view.gt.hit.sum()) if view.gt is not None else None, **metrics})
+    bar.close()
     write_gif(out / "turntable.gif", gif)
     if field is not None and not any(record["neural_pixels_hit"] for record in frames):
         warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)

@@ -99,6 +99,20 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
         dr.set_thread_count(threads)
 
 
+def trace_views(rays, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
+                empty_space=None) -> tuple[list[DepthNormals], int]:
+    """Trace several views' rays ([(origins, directions)], each of ``resolution``) in one wavefront:
+    the last rays of every view share the evaluator's calls. Their images and the evaluations of all."""
+    import mitsuba as mi
+
+    origins, directions = (mi.Vector3f([dr.concat([ray[part][axis] for ray in rays]) for axis in range(3)]) for part in (0, 1))
+    width, height = resolution
+    result = trace(origins, directions, evaluator, (width, height * len(rays)), settings, empty_space)
+    images = [DepthNormals(depth, normals) for depth, normals in
+              zip(np.split(result.image.depth, len(rays)), np.split(result.image.normals, len(rays)))]
+    return images, result.evaluations
+
+
 def _trace(origins, directions, evaluator, resolution, settings, empty_space) -> TraceResult:
     import mitsuba as mi
 

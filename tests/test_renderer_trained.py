@@ -74,3 +74,12 @@ def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
     near = fp32.abs() < 0.05
     assert near.sum() > 1000
     assert (bf16 - fp32)[near].abs().max() < TraceSettings().band_over_error * evaluator.march_error
+
+
+def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot, renders):
+    rig = load_rig("turntable")
+    together = ShapeRenderer(rig, spot, evaluator="torch").views(list(FRAMES))
+    for alone, view in zip(renders["torch"], together):
+        assert np.array_equal(alone.hit, view.neural.hit)
+        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5  # batch composition moves fp32 rounding only
+        assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
