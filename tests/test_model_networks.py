@@ -148,7 +148,9 @@ def test_relu_dropout_drops_the_given_fraction_and_leaves_the_scale_to_the_next_
     assert torch.equal(x.grad, kept.to(dtype))  # d(relu(x) * keep)/dx
     assert relu_dropout.output_scale == 256 / 205
     assert relu_dropout.eval().output_scale == 1.0
-    assert torch.equal(relu_dropout(x), torch.relu(x))
+    assert torch.equal(relu_dropout(x), torch.relu(x))  # x needs its gradient: not overwritten
+    with torch.no_grad():  # no graph: relu in place, the same values
+        assert torch.equal(relu_dropout(x.detach().clone()), torch.relu(x))
 
 
 def test_decoder_with_dropout_matches_the_usual_formulation():
