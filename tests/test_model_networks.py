@@ -185,6 +185,23 @@ def test_decoder_with_dropout_matches_the_usual_formulation():
         assert torch.allclose(folded_grad, parameter.grad, atol=1e-5)
 
 
+@pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None, reason="torch without oneDNN's fused linear")
+def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values(monkeypatch):
+    import model.decoder as decoder
+
+    field = ShapeField(build("pe"), 1).for_inference(torch.bfloat16)
+    calls = []
+    fused = decoder._LINEAR_POINTWISE
+    monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", lambda *args: calls.append(1) or fused(*args))
+    batch = points(512)
+    with torch.no_grad():
+        fused_values = field(batch).float()
+        monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", None)
+        plain_values = field(batch).float()
+    assert len(calls) == 2  # the hidden layers of 4 that neither read the input nor are the last
+    assert (fused_values - plain_values).abs().max() <= 1e-2  # at most a bf16 rounding step apart
+
+
 @pytest.mark.parametrize(("dtype", "multiple"), [(torch.bfloat16, BF16_BATCH_MULTIPLE), (torch.float32, 1)])
 def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(dtype, multiple):
     field = ShapeField(build("self_pe"), 1).for_inference(dtype)
