@@ -39,7 +39,7 @@ from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
 from sdfrender.sdf_evaluators import EVALUATORS, evaluate_numpy, make_evaluator  # noqa: E402
-from sdfrender.render import FRAMES_PER_TRACE  # noqa: E402
+from sdfrender.render import FRAMES_PER_TRACE, frame_groups  # noqa: E402
 from sdfrender.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
 
 
@@ -128,9 +128,9 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
             start, together = time.perf_counter(), 0
-            for first in range(0, len(views), FRAMES_PER_TRACE):
-                group = [(origins, directions) for _, origins, directions in views[first:first + FRAMES_PER_TRACE]]
-                together += trace_views(group, evaluator, (rig.resolution,) * 2, empty_space=grid)[1]
+            for group in frame_groups(len(views)):
+                rays = [views[index][1:] for index in group]
+                together += trace_views(rays, evaluator, (rig.resolution,) * 2, empty_space=grid)[1]
             together_seconds.append((time.perf_counter() - start) / len(views))
         ms = median_ms(seconds)
         amortized = ms + 1000 * grid_seconds / 24
@@ -140,8 +140,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
               f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         if getattr(evaluator, "march_error", 0.0):
-            band = max(TraceSettings().precise_band, TraceSettings().band_over_error * evaluator.march_error)
-            print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, precise band {band:.2e}")
+            print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, "
+                  f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
 

@@ -88,7 +88,6 @@ def reconstruct_command(args: argparse.Namespace) -> int:
 def evaluate_command(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
     from .reconstruct import ReconstructionLayout
-    from .sdf_evaluators import resolve_evaluator
 
     if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
@@ -97,8 +96,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
         if main(["reconstruct", str(args.experiment), "--split", args.split, *data,
                  *(["--quiet"] if args.quiet else [])]) not in (EXIT_OK, EXIT_FAILURES):
             return EXIT_USAGE
-    evaluator = resolve_evaluator(args.evaluator)
-    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=evaluator,
+    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
                       rig=args.rig, progress=not args.quiet)
     eval_folder = args.experiment / "eval"
     print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {eval_folder / 'metrics.json'}, "
@@ -120,10 +118,8 @@ def compare_command(args: argparse.Namespace) -> int:
 
 def regress_command(args: argparse.Namespace) -> int:
     from .regress import regress
-    from .sdf_evaluators import resolve_evaluator
 
-    evaluator = resolve_evaluator(args.evaluator)
-    result = regress(args.experiment, args.update, args.shapes, evaluator, args.rig, progress=not args.quiet)
+    result = regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet)
     for comparison in result.comparisons:
         if not comparison.passed:
             print(comparison.summary())
@@ -168,7 +164,6 @@ def render_command(args: argparse.Namespace) -> int:
     from .render import render_turntable
     from .render_backend import use_backend
     from .rigs import load_rig
-    from .sdf_evaluators import resolve_evaluator
 
     from .render import RenderError
 
@@ -176,7 +171,6 @@ def render_command(args: argparse.Namespace) -> int:
     if args.mesh is None and args.shape is None:
         raise RenderError("give --shape ID (a shape of --experiment, default: the shipped model) or --mesh PATH")
     use_backend(args.device)
-    evaluator = resolve_evaluator(args.evaluator)
     if args.mesh is not None:
         from .prepare import load_normalized
 
@@ -192,7 +186,7 @@ def render_command(args: argparse.Namespace) -> int:
         if shape.gt_mesh is None:
             print(f"warning: {args.shape}: its dataset's GT mesh is not at hand; rendering the neural SDF alone", file=sys.stderr)
         out = args.out or experiment / "renders" / args.shape / rig.name
-        report = render_turntable(rig, out, shape.field, shape.gt_mesh, evaluator, label=args.shape, progress=not args.quiet)
+        report = render_turntable(rig, out, shape.field, shape.gt_mesh, args.evaluator, label=args.shape, progress=not args.quiet)
     seconds = [frame["seconds_neural"] for frame in report["frames"]]
     print(f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out} "
           f"(neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] else
@@ -227,9 +221,10 @@ def slice_command(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .prepare import PrepareConfig
     from .render import DEFAULT_EVALUATOR
-    from .sdf_evaluators import AUTO, EVALUATORS
+    from .sdf_evaluators import AUTO, EVALUATORS, resolve_evaluator
 
-    evaluators = (AUTO, *EVALUATORS)
+    # --evaluator of evaluate, regress and render: auto becomes the evaluator it stands for here
+    evaluator_choice = dict(choices=(AUTO, *EVALUATORS), type=resolve_evaluator)
 
     parser = argparse.ArgumentParser(
         prog="sdfrender",
@@ -304,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--split", default="test", help="(default: test)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
-    evaluator.add_argument("--evaluator", choices=evaluators, default=DEFAULT_EVALUATOR,
+    evaluator.add_argument("--evaluator", **evaluator_choice, default=DEFAULT_EVALUATOR,
                            help=f"SDF evaluator of the tracer, as for render (default: {DEFAULT_EVALUATOR})")
     evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
     evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -332,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     guard.add_argument("--update", action="store_true", help="replace the references with this run's renders "
                        "(prints what changed)")
     guard.add_argument("--shapes", nargs="+", metavar="ID", help="training shapes to render (default: all)")
-    guard.add_argument("--evaluator", choices=evaluators, default="torch",
+    guard.add_argument("--evaluator", **evaluator_choice, default="torch",
                        help="SDF evaluator of the tracer; references are kept per evaluator (default: torch, "
                        "the same on every CPU)")
     guard.add_argument("--rig", default="regression", help="shipped rig name or rig JSON (default: regression)")
@@ -366,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     renderer.add_argument("--rig", default="turntable", help="shipped rig name (turntable, evaluation) or rig JSON file (default: turntable)")
     renderer.add_argument("--frames", type=int, help="override the rig's frame count")
     renderer.add_argument("--resolution", type=int, help="override the rig's image size in pixels")
-    renderer.add_argument("--evaluator", choices=evaluators, default=DEFAULT_EVALUATOR,
+    renderer.add_argument("--evaluator", **evaluator_choice, default=DEFAULT_EVALUATOR,
                           help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
                           "fp32, or torch marching in bf16 with fp32 near the surface; auto: torch-bf16 where the CPU "
                           "has AVX-512 BF16 or AMX, else torch (default: auto)")

@@ -36,9 +36,14 @@ class RenderError(ValueError):
 
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where bf16 is native, else torch: the fastest in bench/render.py
-# frames traced in one wavefront (ShapeRenderer.views): paper-size bf16 frames 1.19-1.30x faster with 4
-# than one at a time, the same images (README, Benchmarks)
+# frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
+# (CPU-size) faster with 4 than one at a time, the same images (README, Benchmarks)
 FRAMES_PER_TRACE = 4
+
+
+def frame_groups(count: int) -> list[list[int]]:
+    """Frames 0 .. count - 1 in the groups traced together, FRAMES_PER_TRACE at a time."""
+    return [list(range(first, min(first + FRAMES_PER_TRACE, count))) for first in range(0, count, FRAMES_PER_TRACE)]
 
 
 @dataclass
@@ -138,9 +143,8 @@ def turntable_frame(view: ViewRender, folder: Path) -> np.ndarray:
 
 
 def _grouped_views(renderer: ShapeRenderer, count: int):
-    """(frame, view) for frames 0 .. count - 1, traced FRAMES_PER_TRACE at a time."""
-    for first in range(0, count, FRAMES_PER_TRACE):
-        group = list(range(first, min(first + FRAMES_PER_TRACE, count)))
+    """(frame, view) for frames 0 .. count - 1, traced in their frame_groups."""
+    for group in frame_groups(count):
         yield from zip(group, renderer.views(group))
 
 

@@ -119,10 +119,11 @@ def largest_march_error(precise_field, march_field, count: int = 65536, near: fl
     [-1, 1]^3 whose marching value lies within ``near`` of zero."""
     points = torch.rand(count, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
     with torch.no_grad():
-        points = points[march_field.in_chunks(points, 4096).abs() < near]
-        if len(points) == 0:
+        march = march_field.in_chunks(points, 4096)
+        close = march.abs() < near
+        if not close.any():
             return 0.0
-        return float((march_field.in_chunks(points, 4096) - precise_field.in_chunks(points, 4096)).abs().max())
+        return float((march[close] - precise_field.in_chunks(points[close], 4096)).abs().max())
 
 
 def resolve_evaluator(name: str) -> str:

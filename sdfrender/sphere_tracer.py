@@ -72,6 +72,10 @@ class TraceSettings:
     # the largest bf16 error near the surface measured on trained DeepSDFs was 1.6e-3 (bench/render.py prints it)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
 
+    def precise_band_of(self, evaluator) -> float:
+        """The band below which ``evaluator``'s marching values are evaluated again precisely."""
+        return max(self.precise_band, self.band_over_error * getattr(evaluator, "march_error", 0.0))
+
 
 @dataclass
 class TraceResult:
@@ -132,7 +136,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     hit = dr.zeros(mi.Bool, count)
     hit_t, hit_f, hit_t_before, hit_f_before = (dr.zeros(Float, count) for _ in range(4))
     evaluations = 0
-    band = max(settings.precise_band, settings.band_over_error * getattr(evaluator, "march_error", 0.0))
+    band = settings.precise_band_of(evaluator)
     for _ in range(settings.max_steps):  # 2.-3. march the still active rays
         if dr.width(ray) == 0:
             break
