@@ -22,11 +22,15 @@ from pathlib import Path
 os.environ["IGL_NUM_THREADS"] = "1"
 os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
+import drjit as dr  # noqa: E402
 import numpy as np  # noqa: E402
+
+dr.set_thread_count(1)
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sdfrender.exact_winding_number import exact_winding_number  # noqa: E402
 from sdfrender.mesh_sources import ShapeSource  # noqa: E402
 from sdfrender.prepare import load_normalized, prepare_shape  # noqa: E402
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
@@ -38,7 +42,7 @@ DEFAULT_MESHES = [REPO / "scenes/meshes/cc0/spot.obj", REPO / "scenes/meshes/cc0
     for name in [
         "single/bunny.off", "single/fandisk.obj", "single/fertility.off",
         "shapes/airplane/psb_1151.obj", "shapes/airplane/psb_1147.obj", "shapes/airplane/psb_1173.obj",
-        "shapes/chair/psb_786.obj", "shapes/lamp/psb_603.obj", "shapes/table/psb_763.obj",
+        "shapes/chair/psb_786.obj", "shapes/lamp/psb_603.obj", "shapes/table/psb_763.obj", "shapes/table/psb_872.obj",
     ]
 ]
 
@@ -71,6 +75,7 @@ def main() -> None:
     print(f"one core, {config.samples} samples per mesh; seconds per mesh")
     print(f"{'mesh':<34}{'faces':>7}{'sdfrender':>11}{'igl-direct':>12}{'naive':>10}{'prepare':>9}{'vs naive':>10}")
     ratios = []
+    exact_winding_number(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))  # compiles its kernel (cached on disk after)
     with tempfile.TemporaryDirectory() as scratch:
         for path in args.meshes:
             mesh, _ = load_normalized(path)

@@ -173,7 +173,10 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
 
 
 def _init_worker(threads: int) -> None:
+    import drjit as dr
+
     os.environ["IGL_NUM_THREADS"] = str(threads)  # read by libigl on first use
+    dr.set_thread_count(threads)  # the exact winding number's kernels
 
 
 def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> bool:

@@ -9,11 +9,13 @@ Method (documented in the README, "How signs are computed"):
    "part soups" before any sign is taken.
 2. **Distance.** The exact Euclidean distance to the nearest triangle, from an
    AABB tree (``igl.point_mesh_squared_distance``; checked against a
-   brute-force search over all triangles in the tests).
+   brute-force search over all triangles in the tests), built over the same
+   surface with long triangles split, for tighter boxes.
 3. **Sign.** The generalized winding number w (Jacobson et al. 2013),
-   inside where w > 0.5, summed exactly over all triangles
-   (``igl.winding_number``) or in its fast hierarchical form (Barill et al.
-   2018, ``igl.fast_winding_number``), whichever this mesh makes cheaper. For a closed mesh w is exactly 1 inside and 0
+   inside where w > 0.5, summed exactly over all triangles in float64
+   (:mod:`sdfrender.exact_winding_number`, a Dr.Jit kernel) or in the fast
+   hierarchical form of Barill et al. 2018 (``igl.fast_winding_number``),
+   whichever is predicted to be cheaper. For a closed mesh w is exactly 1 inside and 0
    outside; for open, multi-part or self-intersecting meshes it degrades
    smoothly (a hole lowers w near it instead of flipping whole regions, and
    overlapping parts add up to w >= 1, still inside). A ball around a point,
@@ -37,13 +39,17 @@ from functools import partial
 
 import numpy as np
 
+from .exact_winding_number import exact_winding_number
 from .mesh_loading import TriangleMesh
 
 INSIDE_WINDING_NUMBER = 0.5
 GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512, 1024)  # cells per side of [-1,1]^3, coarse to fine
 MORTON_BITS = 10  # the finest level has 2^10 cells per side
+TREE_LONGEST_EDGE = 0.4  # distance queries split longer triangles (see unsigned_distance)
 FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical winding number
-EXACT_COST_PER_NEAR_TRIANGLE, EXACT_COST_OFFSET = 5.0, 400.0  # see _cheaper_winding_number
+# seconds on one core here, fitted on the shared meshes (see _cheaper_winding_number):
+EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 25e-6, 5.5e-9  # building the kernels; a point and a triangle
+FAST_SECONDS_PER_POINT, FAST_SECONDS_PER_NEAR_TRIANGLE = 6.9e-7, 8.6e-8  # a point; a triangle of its near field
 
 
 def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
@@ -56,13 +62,39 @@ def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
 
 
 def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
-    """Exact distance from each point to the nearest triangle."""
+    """Exact distance from each point to the nearest triangle.
+
+    Measured to the same surface with its long triangles split
+    (:func:`split_long_triangles`), whose AABB tree has tighter boxes: 1.2-1.8x
+    faster on CAD meshes made of long slivers, the same elsewhere."""
     import igl
 
+    split = split_long_triangles(mesh, TREE_LONGEST_EDGE)
+
     def query(batch):
-        return igl.point_mesh_squared_distance(batch, mesh.vertices, mesh.faces)[0]
+        return igl.point_mesh_squared_distance(batch, split.vertices, split.faces)[0]
 
     return np.sqrt(_in_spatial_order(query, points))
+
+
+def split_long_triangles(mesh: TriangleMesh, longest: float) -> TriangleMesh:
+    """The same surface, each triangle bisected at its longest edge until no edge is longer than ``longest``.
+
+    New vertices are not shared between neighbouring triangles, which leaves
+    distances unchanged; the result is for distance queries, not for writing."""
+    vertices, faces, done = mesh.vertices, mesh.faces, []
+    while len(faces):
+        corners = vertices[faces]
+        edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners[:, [2, 0, 1]], axis=2)  # edge k is opposite corner k
+        long = edges.max(axis=1) > longest
+        done.append(faces[~long])
+        faces, opposite = faces[long], edges[long].argmax(axis=1)
+        rows = np.arange(len(faces))
+        apex, first, second = faces[rows, opposite], faces[rows, (opposite + 1) % 3], faces[rows, (opposite + 2) % 3]
+        middle = np.arange(len(vertices), len(vertices) + len(faces))
+        vertices = np.concatenate([vertices, 0.5 * (vertices[first] + vertices[second])])
+        faces = np.concatenate([np.stack([apex, first, middle], 1), np.stack([apex, middle, second], 1)])
+    return TriangleMesh(vertices, np.concatenate(done))
 
 
 def winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -77,9 +109,7 @@ def _fast_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 
 
 def _exact_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
-    import igl
-
-    return igl.winding_number(mesh.vertices, mesh.faces, points)
+    return exact_winding_number(mesh.vertices, mesh.faces, points)
 
 
 def signed_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -101,7 +131,9 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
     its cell inside its ball; the points no ball covers are tested one by one.
     This gives the same signs as testing every point (tested) at a fraction of
     the cost, which matters most on CAD meshes with long, overlapping
-    triangles, where one evaluation near the surface costs ~100 us.
+    triangles, where one evaluation near the surface costs ~100 us. Which
+    points lend to which depends on distances only, so all tested points are
+    evaluated in one call.
 
     Points are visited in Morton order of the finest grid, where every cell of
     every level is one contiguous run, so no level needs a sort.
@@ -109,20 +141,21 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
     code = _morton_code(points)
     order = np.argsort(code, kind="stable")
     q, d, code = np.ascontiguousarray(points[order], dtype=np.float64), distance[order], code[order]
-    evaluate = _cheaper_winding_number(mesh, q, d)
-    inside = np.zeros(len(points), dtype=bool)
-    pending = np.arange(len(points))
+    lender, pending = np.arange(len(points)), np.arange(len(points))  # every point its own lender at first
     for cells in GRID_LEVELS:
         cell = code >> (3 * (MORTON_BITS - (cells.bit_length() - 1)))
-        pending = _share_within_balls(evaluate, q, d, cell, inside, pending)
-    inside[pending] = evaluate(q[pending]) > INSIDE_WINDING_NUMBER
-    result = np.empty_like(inside)
-    result[order] = inside
+        pending = _lend_within_balls(q, d, cell, lender, pending)
+    tested = np.unique(lender)
+    verdict = np.zeros(len(points), dtype=bool)
+    verdict[tested] = _cheaper_winding_number(mesh, q[tested], d[tested])(q[tested]) > INSIDE_WINDING_NUMBER
+    result = np.empty_like(verdict)
+    result[order] = verdict[lender]
     return result
 
 
-def _share_within_balls(evaluate, points, distance, cell, inside, pending):
-    """Test the farthest-from-surface point of each cell; return the points its ball does not cover.
+def _lend_within_balls(points, distance, cell, lender, pending):
+    """Make the farthest-from-surface point of each cell the lender of the ``pending`` points its
+    ball covers (in ``lender``); return the points no ball covers.
 
     ``points`` are in Morton order, so the ``pending`` points of one ``cell`` are one run.
     """
@@ -133,26 +166,27 @@ def _share_within_balls(evaluate, points, distance, cell, inside, pending):
     starts, run = np.flatnonzero(run_start), np.cumsum(run_start) - 1
     farthest = np.flatnonzero(d == np.maximum.reduceat(d, starts)[run])
     lender_of_run = farthest[np.r_[True, run[farthest][1:] != run[farthest][:-1]]]  # the first farthest point of each run
-    lender = lender_of_run[run]
-    covered = np.einsum("ij,ij->i", q - q[lender], q - q[lender]) < d[lender] ** 2
-    tested = lender_of_run[np.logical_or.reduceat(covered, starts)]
-    verdict = np.zeros(len(q), dtype=bool)
-    verdict[tested] = evaluate(q[tested]) > INSIDE_WINDING_NUMBER
-    inside[pending[covered]] = verdict[lender[covered]]
+    local_lender = lender_of_run[run]
+    covered = np.einsum("ij,ij->i", q - q[local_lender], q - q[local_lender]) < d[local_lender] ** 2
+    lender[pending[covered]] = pending[local_lender[covered]]
     return pending[~covered]
 
 
 def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray):
-    """The winding-number evaluation expected to be faster on this mesh, as a function of points.
+    """The winding-number evaluation expected to be faster for these points of this mesh, as a function of points.
 
-    The exact sum over all triangles (``igl.winding_number``) costs the same
-    for every point; the hierarchical one (``igl.fast_winding_number``) must
-    open every triangle whose bounding sphere, widened by its accuracy factor
-    2, holds the point. Counted at up to 256 near-surface points, that near
-    field predicts its cost (measured here on the 215 shared meshes of up to
-    10k faces: the exact sum wins below about 5 near-field triangles per
-    point plus 400; long CAD slivers make the near field huge, and there the
-    exact sum is up to 2.2x faster). Both give the same signs.
+    The exact sum over all triangles (:func:`exact_winding_number`) costs the
+    same for every point and triangle, plus a one-off cost per triangle; the
+    hierarchical one (``igl.fast_winding_number``) must open every triangle
+    whose bounding sphere, widened by its accuracy factor 2, holds the point.
+    Counted at up to 256 near-surface points, that near field predicts its
+    cost. Fitted on the points ``inside_mask`` tests for the 215 shared meshes
+    of up to 10k faces: the choice costs 1% more time than the better of the
+    two each time (63.6 s vs 63.0 s in all), and 44% of the time of the
+    hierarchy alone; long CAD slivers make the near field huge, and there the
+    exact sum is up to 11x faster. The exact sum is exact; the hierarchy
+    differed from it at 225 of the 10.3M points tested (64 meshes), within
+    0.017 of the surface where checked.
     """
     near = np.flatnonzero((distance > 0.003) & (distance < 0.03))
     probe = points[near[:: max(1, len(near) // 256)][:256]] if len(near) else points[:256]
@@ -162,9 +196,10 @@ def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np
         centre = corners.mean(axis=1)
         reach = FAST_WINDING_NUMBER_BETA * np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
         squared = (probe**2).sum(1)[:, None] + (centre**2).sum(1)[None] - 2.0 * probe @ centre.T
-        near_field += np.sum(squared < reach**2) / len(probe)
-    exact_is_cheaper = len(mesh.faces) < EXACT_COST_PER_NEAR_TRIANGLE * near_field + EXACT_COST_OFFSET
-    return partial(_exact_winding_number if exact_is_cheaper else _fast_winding_number, mesh)
+        near_field += np.sum(squared < reach**2) / max(len(probe), 1)
+    exact_seconds = len(mesh.faces) * (EXACT_SECONDS_PER_TRIANGLE + len(points) * EXACT_SECONDS_PER_PAIR)
+    fast_seconds = len(points) * (FAST_SECONDS_PER_POINT + FAST_SECONDS_PER_NEAR_TRIANGLE * near_field)
+    return partial(_exact_winding_number if exact_seconds < fast_seconds else _fast_winding_number, mesh)
 
 
 def _morton_code(points: np.ndarray) -> np.ndarray:

@@ -8,7 +8,11 @@ import pytest
 from sdfrender.mesh_loading import TriangleMesh, load_mesh
 from sdfrender.normalization import Normalization
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
-from sdfrender.signed_distance import MORTON_BITS, _cheaper_winding_number, _morton_code, inside_mask, orient_faces, signed_distance, unsigned_distance, winding_number
+from sdfrender.exact_winding_number import exact_winding_number
+from sdfrender.sdf_samples import sample_surface
+from sdfrender.signed_distance import (
+    MORTON_BITS, _cheaper_winding_number, _morton_code, inside_mask, orient_faces, signed_distance, split_long_triangles, unsigned_distance,
+)
 
 from .geometry import brute_force_distance, icosphere
 
@@ -48,6 +52,20 @@ def test_distances_match_brute_force_search(shared_data, name):
     np.testing.assert_allclose(unsigned_distance(mesh, points), brute_force_distance(points, mesh), atol=1e-5, rtol=0)
 
 
+def test_splitting_long_triangles_keeps_the_surface(shared_data):
+    import igl
+
+    mesh = normalized(shared_data / "shapes/table/psb_872.obj")
+    split = split_long_triangles(mesh, 0.4)
+    corners = split.vertices[split.faces]
+    assert np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max() <= 0.4
+    assert len(split.faces) > 2 * len(mesh.faces)
+    np.testing.assert_allclose(split.face_areas.sum(), mesh.face_areas.sum(), rtol=1e-12)
+    points = sample_sdf_points(mesh, SamplingConfig(samples=5000), np.random.default_rng(9))
+    unsplit = np.sqrt(igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces)[0])
+    np.testing.assert_allclose(unsigned_distance(mesh, points), unsplit, atol=1e-12, rtol=0)
+
+
 def test_inconsistent_winding_is_repaired():
     sphere = icosphere(0.5)
     flipped = sphere.faces.copy()
@@ -80,9 +98,29 @@ def test_signs_shared_within_empty_balls_equal_direct_winding_numbers(shared_dat
     mesh = orient_faces(normalized(shared_data / name))
     points = sample_sdf_points(mesh, SamplingConfig(samples=30_000), np.random.default_rng(4))
     distance = unsigned_distance(mesh, points)
-    direct = winding_number(mesh, points) > 0.5
+    direct = exact_winding_number(mesh.vertices, mesh.faces, points) > 0.5
     shared = inside_mask(mesh, points, distance)
     assert np.mean(shared == direct) >= 0.9995
+
+
+def test_exact_winding_number_is_one_inside_a_closed_mesh_and_zero_outside():
+    sphere = icosphere(0.5)
+    points = np.random.default_rng(6).uniform(-1, 1, (3000, 3))
+    radius = np.linalg.norm(points, axis=1)
+    points = points[np.abs(radius - 0.5) > 0.02]  # clear of the faceted surface
+    w = exact_winding_number(sphere.vertices, sphere.faces, points)
+    np.testing.assert_allclose(w, (np.linalg.norm(points, axis=1) < 0.5).astype(float), atol=1e-9)
+
+
+def test_exact_winding_number_matches_libigl_next_to_long_slivers(shared_data):
+    """Float64 with per-triangle normals: exact even 1e-4 from CAD slivers, where a float32 sum is off by whole units."""
+    import igl
+
+    mesh = orient_faces(normalized(shared_data / "shapes/table/psb_872.obj"))
+    surface, _ = sample_surface(mesh, 4000, np.random.default_rng(7))
+    points = surface + np.random.default_rng(8).normal(0.0, 1e-3, surface.shape)
+    w = exact_winding_number(mesh.vertices, mesh.faces, points)
+    np.testing.assert_allclose(w, igl.winding_number(mesh.vertices, mesh.faces, points), atol=1e-8, rtol=0)
 
 
 def test_morton_order_makes_every_coarser_cell_one_run():
