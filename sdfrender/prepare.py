@@ -24,6 +24,7 @@ import numpy as np
 from .atomic_io import stale_temporaries, write_json, write_npz, write_ply
 from .config_cli import option
 from .dataset_layout import DatasetLayout
+from .doctor import require_llvm_backend
 from .mesh_loading import MeshError, TriangleMesh, load_mesh
 from .mesh_sources import ShapeSource, find_shapes
 from .normalization import Normalization
@@ -64,6 +65,7 @@ class PrepareSummary:
 
 def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSummary:
     """Prepare every shape of ``config.sources`` into ``config.out``; return what happened."""
+    require_llvm_backend()  # signs may need the exact winding number's Dr.Jit kernels
     layout = DatasetLayout(Path(config.out))
     if layout.root.exists() and not layout.root.is_dir():
         raise PrepareError(f"{layout.root}: --out must be a folder, and this is a file")

@@ -134,6 +134,17 @@ def test_resume_redoes_only_unfinished_shapes(shipped_meshes, tmp_path, capsys):
     assert layout.samples("cc0/bob").stat().st_mtime_ns == before
 
 
+def test_unusable_llvm_backend_stops_before_any_work(shipped_meshes, tmp_path, capsys, monkeypatch):
+    import sdfrender.doctor
+
+    problem = "Dr.Jit loaded libLLVM 15, which aborts on fmaximum; install libllvm19"
+    monkeypatch.setattr(sdfrender.doctor, "llvm_backend_problem", lambda: problem)
+    out = tmp_path / "data"
+    assert prepare(shipped_meshes, "--out", out) == 2
+    assert capsys.readouterr().err.strip() == f"sdfrender prepare: error: {problem}"
+    assert not out.exists()
+
+
 def test_changed_settings_are_refused_unless_overwrite(shipped_meshes, tmp_path, capsys):
     out = tmp_path / "data"
     assert prepare(shipped_meshes, "--out", out) == 0
