@@ -28,10 +28,12 @@ def exact_winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.nda
     from .doctor import require_llvm_backend
 
     require_llvm_backend()
+    if len(points) == 0:
+        return np.zeros(0)
     blocks = _triangle_blocks(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     px, py, pz = (Float64(np.ascontiguousarray(points[:, axis], np.float64)) for axis in range(3))
     half_solid_angles = dr.zeros(Float64, len(points))
-    for block in blocks:
+    for block in blocks:  # the same kernel for every block (its triangles come in a buffer), so it compiles once
         data = Float64(block)
         for first in range(0, len(block), _VALUES_PER_TRIANGLE):
             v = [dr.gather(Float64, data, first + k) for k in range(_VALUES_PER_TRIANGLE)]

@@ -110,6 +110,7 @@ def test_exact_winding_number_is_one_inside_a_closed_mesh_and_zero_outside():
     points = points[np.abs(radius - 0.5) > 0.02]  # clear of the faceted surface
     w = exact_winding_number(sphere.vertices, sphere.faces, points)
     np.testing.assert_allclose(w, (np.linalg.norm(points, axis=1) < 0.5).astype(float), atol=1e-9)
+    assert exact_winding_number(sphere.vertices, sphere.faces, np.zeros((0, 3))).shape == (0,)
 
 
 def test_exact_winding_number_matches_libigl_next_to_long_slivers(shared_data):
