@@ -12,10 +12,11 @@ Method (documented in the README, "How signs are computed"):
    brute-force search over all triangles in the tests), built over the same
    surface with long triangles split, for tighter boxes.
 3. **Sign.** The generalized winding number w (Jacobson et al. 2013),
-   inside where w > 0.5, summed exactly over all triangles in float64
-   (:mod:`sdfrender.exact_winding_number`, a Dr.Jit kernel) or in the fast
-   hierarchical form of Barill et al. 2018 (``igl.fast_winding_number``),
-   whichever is predicted to be cheaper. For a closed mesh w is exactly 1 inside and 0
+   inside where w > 0.5. It is a sum over triangles: the triangles longer
+   than a length chosen per mesh are summed exactly in float64
+   (:mod:`sdfrender.exact_winding_number`, a Dr.Jit kernel), the rest in the
+   fast hierarchical form of Barill et al. 2018 (``igl.fast_winding_number``),
+   split where the predicted cost is least. For a closed mesh w is exactly 1 inside and 0
    outside; for open, multi-part or self-intersecting meshes it degrades
    smoothly (a hole lowers w near it instead of flipping whole regions, and
    overlapping parts add up to w >= 1, still inside). A ball around a point,
@@ -50,6 +51,7 @@ FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical w
 # seconds on one core here, fitted on the shared meshes (see _cheaper_winding_number):
 EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 25e-6, 5.5e-9  # building the kernels; a point and a triangle
 FAST_SECONDS_PER_POINT, FAST_SECONDS_PER_NEAR_TRIANGLE = 6.9e-7, 8.6e-8  # a point; a triangle of its near field
+SPLIT_LENGTHS = (0.0, 0.05, 0.1, 0.2, 0.4, np.inf)  # triangles longer than this are summed exactly (see _cheaper_winding_number)
 
 
 def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
@@ -106,10 +108,6 @@ def _fast_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     import igl
 
     return igl.fast_winding_number(mesh.vertices, mesh.faces, points)
-
-
-def _exact_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
-    return exact_winding_number(mesh.vertices, mesh.faces, points)
 
 
 def signed_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -173,33 +171,50 @@ def _lend_within_balls(points, distance, cell, lender, pending):
 
 
 def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray):
-    """The winding-number evaluation expected to be faster for these points of this mesh, as a function of points.
+    """The winding-number evaluation expected to be fastest for these points of this mesh, as a function of points.
 
-    The exact sum over all triangles (:func:`exact_winding_number`) costs the
-    same for every point and triangle, plus a one-off cost per triangle; the
-    hierarchical one (``igl.fast_winding_number``) must open every triangle
-    whose bounding sphere, widened by its accuracy factor 2, holds the point.
-    Counted at up to 256 near-surface points, that near field predicts its
-    cost. Fitted on the points ``inside_mask`` tests for the 215 shared meshes
-    of up to 10k faces: the choice costs 1% more time than the better of the
-    two each time (63.6 s vs 63.0 s in all), and 44% of the time of the
-    hierarchy alone; long CAD slivers make the near field huge, and there the
-    exact sum is up to 11x faster. The exact sum is exact; the hierarchy
-    differed from it at 225 of the 10.3M points tested (64 meshes), within
-    0.017 of the surface where checked.
+    w is a sum over triangles, so it can be split: the exact sum
+    (:func:`exact_winding_number`) over the triangles longer than some length
+    L, and the hierarchical one (``igl.fast_winding_number``) over the rest.
+    The exact sum costs the same for every point and triangle, plus a one-off
+    cost per triangle; the hierarchy must open every triangle whose bounding
+    sphere, widened by its accuracy factor 2, holds the point, and long CAD
+    slivers are near every point. Counted at up to 256 near-surface points,
+    that near field predicts the hierarchy's cost; the L of least predicted
+    cost is taken among ``SPLIT_LENGTHS`` (0: all exact; inf: all
+    hierarchical). The costs were fitted on the points ``inside_mask`` tests
+    for the 215 shared meshes of up to 10k faces. The exact sum is exact; the
+    hierarchy alone differed from it at 225 of the 10.3M points tested (64
+    meshes), within 0.017 of the surface where checked.
     """
     near = np.flatnonzero((distance > 0.003) & (distance < 0.03))
     probe = points[near[:: max(1, len(near) // 256)][:256]] if len(near) else points[:256]
-    near_field = 0.0
+    corners = mesh.vertices[mesh.faces]
+    longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners[:, [2, 0, 1]], axis=2).max(axis=1)
+    near_probes = np.zeros(len(mesh.faces))  # per triangle, the fraction of probes in its near field
     for first in range(0, len(mesh.faces), 16384):
-        corners = mesh.vertices[mesh.faces[first : first + 16384]]
-        centre = corners.mean(axis=1)
-        reach = FAST_WINDING_NUMBER_BETA * np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+        chunk = corners[first : first + 16384]
+        centre = chunk.mean(axis=1)
+        reach = FAST_WINDING_NUMBER_BETA * np.linalg.norm(chunk - centre[:, None], axis=2).max(axis=1)
         squared = (probe**2).sum(1)[:, None] + (centre**2).sum(1)[None] - 2.0 * probe @ centre.T
-        near_field += np.sum(squared < reach**2) / max(len(probe), 1)
-    exact_seconds = len(mesh.faces) * (EXACT_SECONDS_PER_TRIANGLE + len(points) * EXACT_SECONDS_PER_PAIR)
-    fast_seconds = len(points) * (FAST_SECONDS_PER_POINT + FAST_SECONDS_PER_NEAR_TRIANGLE * near_field)
-    return partial(_exact_winding_number if exact_seconds < fast_seconds else _fast_winding_number, mesh)
+        near_probes[first : first + 16384] = np.sum(squared < reach**2, axis=0) / max(len(probe), 1)
+
+    def seconds(length):
+        exact = longest > length
+        fast_part = len(points) * (FAST_SECONDS_PER_POINT + FAST_SECONDS_PER_NEAR_TRIANGLE * near_probes[~exact].sum())
+        return exact.sum() * (EXACT_SECONDS_PER_TRIANGLE + len(points) * EXACT_SECONDS_PER_PAIR) + (fast_part if (~exact).any() else 0.0)
+
+    return partial(_split_winding_number, mesh, longest > min(SPLIT_LENGTHS, key=seconds))
+
+
+def _split_winding_number(mesh: TriangleMesh, exact: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """w summed exactly over the ``exact`` triangles and hierarchically over the others."""
+    w = np.zeros(len(points))
+    if exact.any():
+        w += exact_winding_number(mesh.vertices, mesh.faces[exact], points)
+    if not exact.all():
+        w += _fast_winding_number(TriangleMesh(mesh.vertices, np.ascontiguousarray(mesh.faces[~exact])), points)
+    return w
 
 
 def _morton_code(points: np.ndarray) -> np.ndarray:

@@ -136,9 +136,17 @@ def test_morton_order_makes_every_coarser_cell_one_run():
     assert decoded == list(cell)
 
 
-@pytest.mark.parametrize(("name", "expected"), [("shapes/airplane/psb_1173.obj", "_exact_winding_number"), ("cc0/bob.obj", "_fast_winding_number")])
-def test_long_slivers_choose_the_exact_winding_number(shared_data, name, expected):
-    """CAD slivers defeat the hierarchy; a smooth scan does not (both branches of the test above run)."""
+@pytest.mark.parametrize(("name", "sums_slivers_exactly"), [("shapes/airplane/psb_1173.obj", True), ("cc0/bob.obj", False)])
+def test_long_slivers_are_summed_exactly(shared_data, name, sums_slivers_exactly):
+    """CAD slivers defeat the hierarchy, so their part of w is summed exactly; a smooth scan's is not."""
     mesh = orient_faces(normalized(shared_data / name))
     points = sample_sdf_points(mesh, SamplingConfig(samples=30_000), np.random.default_rng(4))
-    assert _cheaper_winding_number(mesh, points, unsigned_distance(mesh, points)).func.__name__ == expected
+    evaluate = _cheaper_winding_number(mesh, points, unsigned_distance(mesh, points))
+    exact = evaluate.args[1]
+    assert exact.any() == sums_slivers_exactly
+    if sums_slivers_exactly:
+        corners = mesh.vertices[mesh.faces]
+        longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+        if (~exact).any():
+            assert longest[exact].min() > longest[~exact].max()
+        np.testing.assert_allclose(evaluate(points[:3000]), exact_winding_number(mesh.vertices, mesh.faces, points[:3000]), atol=0.02)
