@@ -86,8 +86,7 @@ def split_long_triangles(mesh: TriangleMesh, longest: float) -> TriangleMesh:
     distances unchanged; the result is for distance queries, not for writing."""
     vertices, faces, done = mesh.vertices, mesh.faces, []
     while len(faces):
-        corners = vertices[faces]
-        edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners[:, [2, 0, 1]], axis=2)  # edge k is opposite corner k
+        edges = _edge_lengths(vertices[faces])
         long = edges.max(axis=1) > longest
         done.append(faces[~long])
         faces, opposite = faces[long], edges[long].argmax(axis=1)
@@ -97,6 +96,11 @@ def split_long_triangles(mesh: TriangleMesh, longest: float) -> TriangleMesh:
         vertices = np.concatenate([vertices, 0.5 * (vertices[first] + vertices[second])])
         faces = np.concatenate([np.stack([apex, first, middle], 1), np.stack([apex, middle, second], 1)])
     return TriangleMesh(vertices, np.concatenate(done))
+
+
+def _edge_lengths(corners: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) triangle corners -> (F, 3) edge lengths, edge k opposite corner k."""
+    return np.linalg.norm(corners[:, [1, 2, 0]] - corners[:, [2, 0, 1]], axis=2)
 
 
 def winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -190,7 +194,7 @@ def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np
     near = np.flatnonzero((distance > 0.003) & (distance < 0.03))
     probe = points[near[:: max(1, len(near) // 256)][:256]] if len(near) else points[:256]
     corners = mesh.vertices[mesh.faces]
-    longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners[:, [2, 0, 1]], axis=2).max(axis=1)
+    longest = _edge_lengths(corners).max(axis=1)
     near_probes = np.zeros(len(mesh.faces))  # per triangle, the fraction of probes in its near field
     for first in range(0, len(mesh.faces), 16384):
         chunk = corners[first : first + 16384]
