@@ -6,8 +6,11 @@ Columns, all measured in this run on the same sample points:
   naive       trimesh.proximity.closest_point + ray-parity inside test (mesh.contains); timed on
               --naive-points points and scaled linearly to 250k (it is too slow to run in full)
 and `prepare` = the whole per-shape job of `sdfrender prepare` (load, normalize, orient, sample, write).
+With --part-soups: only that job, for every mesh of ../shared/data/shapes, and its distribution over
+the meshes of up to 10k faces (the issue's target is at most 2 s per mesh on one core).
 
     python bench/prepare.py [--naive-points 10000] [--meshes PATH ...]
+    python bench/prepare.py --part-soups
 """
 
 from __future__ import annotations
@@ -70,12 +73,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--meshes", nargs="*", type=Path, default=[p for p in DEFAULT_MESHES if p.exists()])
     parser.add_argument("--naive-points", type=int, default=10_000)
+    parser.add_argument("--part-soups", action="store_true", help="time the prepare job on every shared part soup")
     args = parser.parse_args()
     config = SamplingConfig()
+    exact_winding_number(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))  # compiles its kernel (cached on disk after)
+    if args.part_soups:
+        return part_soup_distribution(config)
     print(f"one core, {config.samples} samples per mesh; seconds per mesh")
     print(f"{'mesh':<34}{'faces':>7}{'sdfrender':>11}{'igl-direct':>12}{'naive':>10}{'prepare':>9}{'vs naive':>10}")
     ratios = []
-    exact_winding_number(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))  # compiles its kernel (cached on disk after)
     with tempfile.TemporaryDirectory() as scratch:
         for path in args.meshes:
             mesh, _ = load_normalized(path)
@@ -95,6 +101,24 @@ def main() -> None:
                 flush=True,
             )
     print(f"median speed-up over the naive baseline: {np.median(ratios):.1f}x")
+
+
+def part_soup_distribution(config: SamplingConfig, max_faces: int = 10_000, target: float = 2.0) -> None:
+    """Seconds of the whole prepare job per shared part soup, and their distribution."""
+    paths = sorted((SHARED / "shapes").glob("*/*.obj"))
+    seconds = []
+    with tempfile.TemporaryDirectory() as scratch:
+        for path in paths:
+            record = prepare_shape(ShapeSource(path.parent.name, path.stem, path), Path(scratch), config, 0)
+            if record["status"] != "ok":
+                print(f"{path}: {record['error']}")
+            elif record["faces"] <= max_faces:
+                seconds.append((record["seconds"]["total"], f"{path.parent.name}/{path.stem}"))
+    times = np.array([t for t, _ in seconds])
+    worst = max(seconds)
+    print(f"{len(paths)} part soups, {len(times)} of up to {max_faces} faces; seconds per mesh (one core, {config.samples} samples):")
+    print(f"  median {np.median(times):.2f}, 90th percentile {np.quantile(times, 0.9):.2f}, worst {worst[0]:.2f} ({worst[1]})")
+    print(f"  within {target:g} s: {np.mean(times <= target):.1%} ({np.sum(times > target)} meshes over it); {times.sum():.0f} s in all")
 
 
 if __name__ == "__main__":
