@@ -187,7 +187,9 @@ def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np
     that near field predicts the hierarchy's cost; the L of least predicted
     cost is taken among ``SPLIT_LENGTHS`` (0: all exact; inf: all
     hierarchical). The costs were fitted on the points ``inside_mask`` tests
-    for the 215 shared meshes of up to 10k faces. The exact sum is exact; the
+    for the 215 shared meshes of up to 10k faces, each method over all
+    triangles (choosing between those two, the model lost 1% of the time
+    against the better one). The exact sum is exact; the
     hierarchy alone differed from it at 225 of the 10.3M points tested (64
     meshes), within 0.017 of the surface where checked.
     """
