@@ -64,7 +64,13 @@ def orient_faces(mesh: TriangleMesh) -> TriangleMesh:
 
 
 def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
-    """Exact distance from each point to the nearest triangle.
+    """Exact distance from each point to the nearest triangle."""
+    order, ordered, _ = _spatial_order(points)
+    return _unsorted(order, _ordered_distance(mesh, ordered))
+
+
+def _ordered_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
+    """Distances of points in Morton order, nearby points next to each other (25-40% faster tree walks).
 
     Measured to the same surface with its long triangles split
     (:func:`split_long_triangles`), whose AABB tree has tighter boxes: 1.2-1.8x
@@ -72,11 +78,7 @@ def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     import igl
 
     split = split_long_triangles(mesh, TREE_LONGEST_EDGE)
-
-    def query(batch):
-        return igl.point_mesh_squared_distance(batch, split.vertices, split.faces)[0]
-
-    return np.sqrt(_in_spatial_order(query, points))
+    return np.sqrt(igl.point_mesh_squared_distance(points, split.vertices, split.faces)[0])
 
 
 def split_long_triangles(mesh: TriangleMesh, longest: float) -> TriangleMesh:
@@ -105,7 +107,8 @@ def _edge_lengths(corners: np.ndarray) -> np.ndarray:
 
 def winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     """Fast generalized winding number of the (oriented) mesh at each point."""
-    return _in_spatial_order(lambda batch: _fast_winding_number(mesh, batch), points)
+    order, ordered, _ = _spatial_order(points)
+    return _unsorted(order, _fast_winding_number(mesh, ordered))
 
 
 def _fast_winding_number(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
@@ -119,8 +122,9 @@ def signed_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 
     ``mesh`` should already be oriented with :func:`orient_faces`.
     """
-    distance = unsigned_distance(mesh, points)
-    return np.where(inside_mask(mesh, points, distance), -distance, distance)
+    order, ordered, code = _spatial_order(points)
+    distance = _ordered_distance(mesh, ordered)
+    return _unsorted(order, np.where(_ordered_inside(mesh, ordered, distance, code), -distance, distance))
 
 
 def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) -> np.ndarray:
@@ -140,19 +144,21 @@ def inside_mask(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray) ->
     Points are visited in Morton order of the finest grid, where every cell of
     every level is one contiguous run, so no level needs a sort.
     """
-    code = _morton_code(points)
-    order = np.argsort(code, kind="stable")
-    q, d, code = np.ascontiguousarray(points[order], dtype=np.float64), distance[order], code[order]
+    order, ordered, code = _spatial_order(points)
+    return _unsorted(order, _ordered_inside(mesh, ordered, distance[order], code))
+
+
+def _ordered_inside(mesh: TriangleMesh, points: np.ndarray, distance: np.ndarray, code: np.ndarray) -> np.ndarray:
+    """:func:`inside_mask` of points in Morton order, with their sorted Morton codes."""
     lender, pending = np.arange(len(points)), np.arange(len(points))  # every point its own lender at first
     for cells in GRID_LEVELS:
         cell = code >> (3 * (MORTON_BITS - (cells.bit_length() - 1)))
-        pending = _lend_within_balls(q, d, cell, lender, pending)
+        pending = _lend_within_balls(points, distance, cell, lender, pending)
     tested = np.unique(lender)
     verdict = np.zeros(len(points), dtype=bool)
-    verdict[tested] = _cheaper_winding_number(mesh, q[tested], d[tested])(q[tested]) > INSIDE_WINDING_NUMBER
-    result = np.empty_like(verdict)
-    result[order] = verdict[lender]
-    return result
+    evaluate = _cheaper_winding_number(mesh, points[tested], distance[tested])
+    verdict[tested] = evaluate(points[tested]) > INSIDE_WINDING_NUMBER
+    return verdict[lender]
 
 
 def _lend_within_balls(points, distance, cell, lender, pending):
@@ -236,10 +242,15 @@ def _morton_code(points: np.ndarray) -> np.ndarray:
     return code
 
 
-def _in_spatial_order(query, points: np.ndarray) -> np.ndarray:
-    """``query(points)``, asked in Morton order, nearby points next to each other (25-40% faster tree walks)."""
-    points = np.asarray(points, dtype=np.float64)
-    order = np.argsort(_morton_code(points), kind="stable")
-    result = np.empty(len(points))
-    result[order] = query(np.ascontiguousarray(points[order]))
+def _spatial_order(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The order that sorts points by Morton code, the points in that order (float64), and their codes."""
+    code = _morton_code(points)
+    order = np.argsort(code, kind="stable")
+    return order, np.ascontiguousarray(points[order], dtype=np.float64), code[order]
+
+
+def _unsorted(order: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Values given in ``order`` put back in the points' own order."""
+    result = np.empty_like(values)
+    result[order] = values
     return result

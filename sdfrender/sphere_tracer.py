@@ -43,7 +43,7 @@ precise band is evaluated again precisely, so hits, refinement and normals
 are decided in fp32 and only the steps far from the surface are cheap. The
 band is ``precise_band`` or ``band_over_error`` times the largest marching
 error the evaluator measured on its field (``march_error``), whichever is
-wider: beyond it a value's sign cannot be wrong.
+wider: beyond it, no error the evaluator measured could flip a value's sign.
 """
 
 from __future__ import annotations
