@@ -49,8 +49,8 @@ MORTON_BITS = 10  # the finest level has 2^10 cells per side
 TREE_LONGEST_EDGE = 0.4  # distance queries split longer triangles (see unsigned_distance)
 FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical winding number
 # seconds on one core here, fitted on the shared meshes (see _cheaper_winding_number):
-EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 25e-6, 5.5e-9  # building the kernels; a point and a triangle
-FAST_SECONDS_PER_POINT, FAST_SECONDS_PER_NEAR_TRIANGLE = 6.9e-7, 8.6e-8  # a point; a triangle of its near field
+EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 84e-6, 3.8e-9  # tracing the kernels; a point and a triangle
+FAST_SECONDS_PER_POINT, FAST_SECONDS_PER_NEAR_TRIANGLE = 2.8e-7, 1.1e-7  # a point; a triangle of its near field
 SPLIT_LENGTHS = (0.0, 0.05, 0.1, 0.2, 0.4, np.inf)  # triangles longer than this are summed exactly (see _cheaper_winding_number)
 
 
@@ -194,8 +194,9 @@ def _cheaper_winding_number(mesh: TriangleMesh, points: np.ndarray, distance: np
     cost is taken among ``SPLIT_LENGTHS`` (0: all exact; inf: all
     hierarchical). The costs were fitted on the points ``inside_mask`` tests
     for the 215 shared meshes of up to 10k faces, each method over all
-    triangles (choosing between those two, the model lost 1% of the time
-    against the better one). The exact sum is exact; the
+    triangles (choosing between those two, the model's choices took 0.1%
+    longer in all than the faster method each time, 0.03 s at most on one
+    mesh). The exact sum is exact; the
     hierarchy alone differed from it at 225 of the 10.3M points tested (64
     meshes), within 0.017 of the surface where checked.
     """

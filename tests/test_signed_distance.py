@@ -8,7 +8,7 @@ import pytest
 from sdfrender.mesh_loading import TriangleMesh, load_mesh
 from sdfrender.normalization import Normalization
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
-from sdfrender.exact_winding_number import exact_winding_number
+from sdfrender.exact_winding_number import exact_winding_number, triangle_strips
 from sdfrender.sdf_samples import sample_surface
 from sdfrender.signed_distance import (
     MORTON_BITS, _cheaper_winding_number, _morton_code, inside_mask, orient_faces, signed_distance, split_long_triangles, unsigned_distance,
@@ -111,6 +111,31 @@ def test_exact_winding_number_is_one_inside_a_closed_mesh_and_zero_outside():
     w = exact_winding_number(sphere.vertices, sphere.faces, points)
     np.testing.assert_allclose(w, (np.linalg.norm(points, axis=1) < 0.5).astype(float), atol=1e-9)
     assert exact_winding_number(sphere.vertices, sphere.faces, np.zeros((0, 3))).shape == (0,)
+
+
+def test_triangle_strips_hold_every_face_once_with_its_own_corners():
+    sphere = icosphere(0.5)
+    corners, triangle_faces = triangle_strips(sphere.faces)
+    real = np.flatnonzero(triangle_faces >= 0)
+    assert sorted(triangle_faces[real]) == list(range(len(sphere.faces)))
+    for slot in real:
+        assert set(corners[slot : slot + 3]) == set(sphere.faces[triangle_faces[slot]])
+    assert len(triangle_faces) < 1.5 * len(sphere.faces)  # a closed mesh strips well: few joins
+
+
+def test_exact_winding_number_without_shared_corners_and_with_flipped_faces():
+    """Faces that share no vertex make strips of one triangle; orientation comes from each face's own normal."""
+    corners = icosphere(0.5).vertices[icosphere(0.5).faces]
+    corners[::3] = corners[::3, ::-1]  # every third face flipped
+    points = np.random.default_rng(9).uniform(-1, 1, (2000, 3))
+    points = points[np.abs(np.linalg.norm(points, axis=1) - 0.5) > 0.02]
+    w = exact_winding_number(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3), points)
+    a, b, c = (corners[None, :, k] - points[:, None] for k in range(3))  # Van Oosterom-Strackee, triangle by triangle
+    length = [np.linalg.norm(x, axis=2) for x in (a, b, c)]
+    det = np.einsum("pfk,pfk->pf", a, np.cross(b, c))
+    den = length[0] * length[1] * length[2] + (a * b).sum(2) * length[2] + (a * c).sum(2) * length[1] + (b * c).sum(2) * length[0]
+    np.testing.assert_allclose(w, np.arctan2(det, den).sum(1) / (2 * np.pi), atol=1e-9)
+    assert np.abs(w).max() < 1.0  # the flipped faces cancel part of the sphere
 
 
 def test_exact_winding_number_matches_libigl_next_to_long_slivers(shared_data):
