@@ -38,9 +38,15 @@ def sample_surface(mesh: TriangleMesh, count: int, rng: np.random.Generator) -> 
     flip = (u + v) > 1.0
     u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
     points = a + u * (b - a) + v * (c - a)
+    return points, _unit_face_normals(mesh)[face]
+
+
+def _unit_face_normals(mesh: TriangleMesh) -> np.ndarray:
+    """Per face, (b - a) x (c - a) made unit length (zero-area faces, never sampled, keep a zero normal)."""
+    a, b, c = (mesh.vertices[mesh.faces[:, k]] for k in range(3))
     normals = np.cross(b - a, c - a)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return points, normals
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / np.where(length > 0.0, length, 1.0)
 
 
 def sample_sdf_points(mesh: TriangleMesh, config: SamplingConfig, rng: np.random.Generator) -> np.ndarray:
