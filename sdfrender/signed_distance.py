@@ -8,9 +8,9 @@ Method (documented in the README, "How signs are computed"):
    (``igl.orient_outward``). This repairs the inconsistent winding of CAD
    "part soups" before any sign is taken.
 2. **Distance.** The exact Euclidean distance to the nearest triangle, from an
-   AABB tree (``igl.point_mesh_squared_distance``; checked against a
-   brute-force search over all triangles in the tests), built over the same
-   surface with long triangles split, for tighter boxes.
+   AABB tree searched by all points at once with bounds from their
+   neighbours (:mod:`sdfrender.nearest_triangle`, Dr.Jit; checked against a
+   brute-force search over all triangles and against libigl in the tests).
 3. **Sign.** The generalized winding number w (Jacobson et al. 2013),
    inside where w > 0.5. It is a sum over triangles: the triangles longer
    than a length chosen per mesh are summed exactly in float64
@@ -42,11 +42,11 @@ import numpy as np
 
 from .exact_winding_number import exact_winding_number
 from .mesh_loading import TriangleMesh
+from .morton_order import MORTON_BITS, morton_code
+from .nearest_triangle import nearest_triangle_distance
 
 INSIDE_WINDING_NUMBER = 0.5
 GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512, 1024)  # cells per side of [-1,1]^3, coarse to fine
-MORTON_BITS = 10  # the finest level has 2^10 cells per side
-TREE_LONGEST_EDGE = 0.4  # distance queries split longer triangles (see unsigned_distance)
 FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical winding number
 # seconds on one core here, fitted on the shared meshes (see _cheaper_winding_number):
 EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 84e-6, 3.8e-9  # tracing the kernels; a point and a triangle
@@ -70,34 +70,8 @@ def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 
 
 def _ordered_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
-    """Distances of points in Morton order, nearby points next to each other (25-40% faster tree walks).
-
-    Measured to the same surface with its long triangles split
-    (:func:`split_long_triangles`), whose AABB tree has tighter boxes: 1.2-1.8x
-    faster on CAD meshes made of long slivers, the same elsewhere."""
-    import igl
-
-    split = split_long_triangles(mesh, TREE_LONGEST_EDGE)
-    return np.sqrt(igl.point_mesh_squared_distance(points, split.vertices, split.faces)[0])
-
-
-def split_long_triangles(mesh: TriangleMesh, longest: float) -> TriangleMesh:
-    """The same surface, each triangle bisected at its longest edge until no edge is longer than ``longest``.
-
-    New vertices are not shared between neighbouring triangles, which leaves
-    distances unchanged; the result is for distance queries, not for writing."""
-    vertices, faces, done = mesh.vertices, mesh.faces, []
-    while len(faces):
-        edges = _edge_lengths(vertices[faces])
-        long = edges.max(axis=1) > longest
-        done.append(faces[~long])
-        faces, opposite = faces[long], edges[long].argmax(axis=1)
-        rows = np.arange(len(faces))
-        apex, first, second = faces[rows, opposite], faces[rows, (opposite + 1) % 3], faces[rows, (opposite + 2) % 3]
-        middle = np.arange(len(vertices), len(vertices) + len(faces))
-        vertices = np.concatenate([vertices, 0.5 * (vertices[first] + vertices[second])])
-        faces = np.concatenate([np.stack([apex, first, middle], 1), np.stack([apex, middle, second], 1)])
-    return TriangleMesh(vertices, np.concatenate(done))
+    """Distances of points in Morton order, where neighbours in the order bound each other's distance."""
+    return nearest_triangle_distance(mesh.vertices[mesh.faces], points)
 
 
 def _edge_lengths(corners: np.ndarray) -> np.ndarray:
@@ -231,27 +205,9 @@ def _split_winding_number(mesh: TriangleMesh, exact: np.ndarray, points: np.ndar
     return w
 
 
-def _spread_bits(values: np.ndarray) -> np.ndarray:
-    """Each value's 10 bits moved to every third bit position."""
-    bits = values.astype(np.int64)
-    for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
-        bits = (bits | (bits << shift)) & mask
-    return bits
-
-
-_SPREAD_CELL = _spread_bits(np.arange(1 << MORTON_BITS))  # a lookup table: 2.2x faster than spreading every point
-
-
-def _morton_code(points: np.ndarray) -> np.ndarray:
-    """Z-order index of each point's cell in the finest grid (2^MORTON_BITS cells per side of [-1,1]^3)."""
-    cells = 1 << MORTON_BITS
-    cell = np.clip(((points + 1.0) * 0.5 * cells).astype(np.int64), 0, cells - 1)
-    return (_SPREAD_CELL[cell[:, 0]] << 2) | (_SPREAD_CELL[cell[:, 1]] << 1) | _SPREAD_CELL[cell[:, 2]]
-
-
 def _spatial_order(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The order that sorts points by Morton code, the points in that order (float64), and their codes."""
-    code = _morton_code(points)
+    code = morton_code(points)
     order = np.argsort(code)  # 5x faster than a stable sort; the order within a finest cell changes no sign
     return order, np.ascontiguousarray(points[order], dtype=np.float64), code[order]
 

@@ -11,8 +11,11 @@ from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.exact_winding_number import exact_winding_number, triangle_strips
 from sdfrender.sdf_samples import sample_surface
 from sdfrender.signed_distance import (
-    MORTON_BITS, _cheaper_winding_number, _morton_code, inside_mask, orient_faces, signed_distance, split_long_triangles, unsigned_distance,
+    _cheaper_winding_number, inside_mask, orient_faces, signed_distance, unsigned_distance,
 )
+
+from sdfrender.morton_order import MORTON_BITS, morton_code
+from sdfrender.nearest_triangle import nearest_triangle_distance
 
 from .geometry import brute_force_distance, icosphere
 
@@ -52,18 +55,31 @@ def test_distances_match_brute_force_search(shared_data, name):
     np.testing.assert_allclose(unsigned_distance(mesh, points), brute_force_distance(points, mesh), atol=1e-5, rtol=0)
 
 
-def test_splitting_long_triangles_keeps_the_surface(shared_data):
+def test_distances_equal_libigl_next_to_long_slivers_in_any_order(shared_data):
+    """The neighbours' bounds only make the search fast: Morton order or not, the distances are libigl's."""
     import igl
 
     mesh = normalized(shared_data / "shapes/table/psb_872.obj")
-    split = split_long_triangles(mesh, 0.4)
-    corners = split.vertices[split.faces]
-    assert np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max() <= 0.4
-    assert len(split.faces) > 2 * len(mesh.faces)
-    np.testing.assert_allclose(split.face_areas.sum(), mesh.face_areas.sum(), rtol=1e-12)
-    points = sample_sdf_points(mesh, SamplingConfig(samples=5000), np.random.default_rng(9))
-    unsplit = np.sqrt(igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces)[0])
-    np.testing.assert_allclose(unsigned_distance(mesh, points), unsplit, atol=1e-12, rtol=0)
+    points = sample_sdf_points(mesh, SamplingConfig(samples=20_000), np.random.default_rng(9))
+    expected = np.sqrt(igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces)[0])
+    np.testing.assert_allclose(unsigned_distance(mesh, points), expected, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(nearest_triangle_distance(mesh.vertices[mesh.faces], points), expected, atol=1e-12, rtol=0)
+
+
+def test_distances_to_degenerate_triangles():
+    """Repeated corners (a zero-length edge) and collinear corners: the distance to the segment they span."""
+    import igl
+
+    rng = np.random.default_rng(0)
+    vertices = np.concatenate([rng.uniform(-1, 1, (30, 3)), [[0.0, 0.0, 0.0], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0]]])
+    faces = np.concatenate([rng.integers(0, 30, (40, 3)), [[30, 31, 32]]])
+    faces[:5, 1] = faces[:5, 0]
+    faces[5:8, 2] = faces[5:8, 1]
+    faces[8:10] = faces[8:10, :1]
+    points = rng.uniform(-1.5, 1.5, (5000, 3))
+    expected = np.sqrt(igl.point_mesh_squared_distance(points, vertices, faces)[0])
+    np.testing.assert_allclose(nearest_triangle_distance(vertices[faces], points), expected, atol=1e-12, rtol=0)
+    assert nearest_triangle_distance(vertices[faces], np.zeros((0, 3))).shape == (0,)
 
 
 def test_inconsistent_winding_is_repaired():
@@ -151,13 +167,13 @@ def test_exact_winding_number_matches_libigl_next_to_long_slivers(shared_data):
 
 def test_morton_order_makes_every_coarser_cell_one_run():
     points = np.random.default_rng(5).uniform(-1.0, 1.0, (20_000, 3))
-    code = np.sort(_morton_code(points))
+    code = np.sort(morton_code(points))
     for cells in (8, 64, 1024):
         coarse = code >> (3 * (MORTON_BITS - (cells.bit_length() - 1)))
         starts = np.flatnonzero(np.r_[True, coarse[1:] != coarse[:-1]])
         assert len(starts) == len(np.unique(coarse))  # no cell appears in two runs
     cell = np.clip(((points[:1] + 1.0) * 512).astype(np.int64), 0, 1023)[0]
-    decoded = [sum(((int(_morton_code(points[:1])[0]) >> (3 * bit + 2 - axis)) & 1) << bit for bit in range(10)) for axis in range(3)]
+    decoded = [sum(((int(morton_code(points[:1])[0]) >> (3 * bit + 2 - axis)) & 1) << bit for bit in range(10)) for axis in range(3)]
     assert decoded == list(cell)
 
 
