@@ -5,17 +5,19 @@ four to a leaf, each box the union of the two below it. All points traverse
 it together, level by level (a wavefront): a (point, box) pair is kept while
 the box is within the point's upper bound on its distance, and at the leaves
 the distance to every kept triangle is computed in float64 (the closest
-point by Ericson's regions) and the least one taken per point.
+point by Ericson's regions) and the least one taken per point. Above the
+last three levels, packets of 16 consecutive points descend instead of
+single points (1.1x).
 
 The bounds make the traversal cheap, and they come from neighbours. In
 Morton order nearby points are next to each other, so every 16th point is
 solved first (every 16th of those before it, and so on down to a few dozen
 points that visit every leaf); each point is then bounded by its distance to
 the nearest triangles of the two solved points around it, which is its exact
-distance for most points. With exact bounds a traversal opens about as few
-boxes as any tree search can; libigl's depth-first search, which starts with
-no bound, opened many more next to the long, overlapping slivers of CAD
-meshes (2.2-4x slower with the same tree over the same triangles).
+distance for most points. libigl's depth-first search, which starts
+without a bound, opens many more boxes next to the long, overlapping slivers
+of CAD meshes: on 250k prepare samples it took 1.84-2.10x as long on four
+such shared meshes, 1.26-1.36x on three others.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import numpy as np
 from .morton_order import morton_code_in_box
 
 TRIANGLES_PER_LEAF = 4
+POINTS_PER_PACKET = 16  # the upper levels are descended by packets of consecutive points
+POINT_LEVELS = 3  # ... down to 3 levels above the leaves, then point by point
 SOLVED_STRIDE = 16  # each level solves every 16th point of the next one first
 _FAR_CORNER = 1e6  # padding triangles: a point far from everything, never the nearest
 _BOUND_SLACK = 1e-9  # relative, so that rounding never prunes the nearest box
@@ -36,7 +40,7 @@ def nearest_triangle_distance(corners: np.ndarray, points: np.ndarray) -> np.nda
     Any order of points gives the same distances; a spatially coherent one
     (Morton order) makes the neighbours' bounds tight and the search fast."""
     import drjit as dr
-    from drjit.llvm import Float64
+    from drjit.llvm import Float64, UInt32
 
     from .doctor import require_llvm_backend
 
@@ -47,9 +51,9 @@ def nearest_triangle_distance(corners: np.ndarray, points: np.ndarray) -> np.nda
     point = [Float64(np.ascontiguousarray(points[:, axis], np.float64)) for axis in range(3)]
     levels = max(0, int(np.ceil(np.log(len(points) / 64) / np.log(SOLVED_STRIDE))))
     strides = [SOLVED_STRIDE**k for k in range(levels, -1, -1)]  # e.g. 4096, 256, 16, 1: about 64 points first
-    nearest, squared = None, None
+    nearest = None
     for level, stride in enumerate(strides):
-        index = dr.arange(dr.llvm.UInt32, 0, len(points), stride)
+        index = dr.arange(UInt32, 0, len(points), stride)
         at = [dr.gather(Float64, point[axis], index) for axis in range(3)]
         if nearest is None:
             bound = dr.full(Float64, np.inf, dr.width(index))  # the first few points visit every leaf
@@ -63,7 +67,7 @@ def _distance_to_neighbours_nearest(tree, at, index, nearest, solved_stride):
     """Per point, the squared distance to the nearest triangles of the two solved points around it."""
     import drjit as dr
 
-    solved = (index // solved_stride)
+    solved = index // solved_stride
     last = dr.width(nearest) - 1
     before = dr.gather(type(index), nearest, solved)
     after = dr.gather(type(index), nearest, dr.minimum(solved + 1, last))
@@ -94,6 +98,33 @@ class _TriangleTree:
         self.low = [Float64(np.ascontiguousarray(low[:, axis])) for axis in range(3)]
         self.high = [Float64(np.ascontiguousarray(high[:, axis])) for axis in range(3)]
 
+    def _descend(self, low, high, bound, item, node, levels):
+        """(item, node) pairs one level down per level, kept while the node's box is within the item's bound."""
+        import drjit as dr
+        from drjit.llvm import Float64, UInt32
+
+        for _ in range(levels):
+            child = dr.arange(UInt32, 2 * dr.width(item))
+            child_item = dr.gather(UInt32, item, child >> 1)
+            child_node = 2 * dr.gather(UInt32, node, child >> 1) + 1 + (child & 1)
+            kept = dr.compress(self._gap(low, high, child_item, child_node) <= dr.gather(Float64, bound, child_item))
+            item, node = dr.gather(UInt32, child_item, kept), dr.gather(UInt32, child_node, kept)
+            dr.eval(item, node)
+        return item, node
+
+    def _gap(self, low, high, item, node, active=True):
+        """Squared distance between the boxes [low, high] of ``item`` and the boxes of ``node``."""
+        import drjit as dr
+        from drjit.llvm import Float64
+
+        gap = 0.0
+        for axis in range(3):
+            below = dr.gather(Float64, self.low[axis], node, active) - dr.gather(Float64, high[axis], item, active)
+            above = dr.gather(Float64, low[axis], item, active) - dr.gather(Float64, self.high[axis], node, active)
+            outside = dr.maximum(dr.maximum(below, above), 0.0)
+            gap += outside * outside
+        return gap
+
     def squared_distance(self, at, triangle):
         """Squared distance from points ``at`` to the triangles ``triangle`` (tree order), lane by lane."""
         import drjit as dr
@@ -103,24 +134,26 @@ class _TriangleTree:
         return _point_triangle_squared_distance(at, corner[0:3], corner[3:6], corner[6:9])
 
     def search(self, at, bound):
-        """Squared distance to, and index of, the nearest triangle of each point, given upper bounds on its square."""
+        """Squared distance to, and index of, the nearest triangle of each point, given upper bounds on its square.
+
+        The upper levels are descended by packets of 16 consecutive points (the
+        box around them against the largest of their bounds), which then split
+        into their points: 16 times fewer pairs where boxes are large."""
         import drjit as dr
         from drjit.llvm import Float64, UInt32
 
         count = dr.width(at[0])
-        point, node = dr.arange(UInt32, count), dr.zeros(UInt32, count)
-        for _ in range(self.depth):
-            child = dr.arange(UInt32, 2 * dr.width(point))
-            child_point = dr.gather(UInt32, point, child >> 1)
-            child_node = 2 * dr.gather(UInt32, node, child >> 1) + 1 + (child & 1)
-            gap = 0.0
-            for axis in range(3):
-                p = dr.gather(Float64, at[axis], child_point)
-                outside = dr.maximum(dr.maximum(dr.gather(Float64, self.low[axis], child_node) - p, p - dr.gather(Float64, self.high[axis], child_node)), 0.0)
-                gap += outside * outside
-            kept = dr.compress(gap <= dr.gather(Float64, bound, child_point))
-            point, node = dr.gather(UInt32, child_point, kept), dr.gather(UInt32, child_node, kept)
-            dr.eval(point, node)
+        packet_levels = max(0, self.depth - POINT_LEVELS)
+        low, high, packet_bound = _packets(at, bound)
+        packets = dr.width(packet_bound)
+        packet, node = self._descend(low, high, packet_bound, dr.arange(UInt32, packets), dr.zeros(UInt32, packets), packet_levels)
+        lane = dr.arange(UInt32, dr.width(packet) * POINTS_PER_PACKET)
+        point = dr.gather(UInt32, packet, lane // POINTS_PER_PACKET) * POINTS_PER_PACKET + lane % POINTS_PER_PACKET
+        node = dr.gather(UInt32, node, lane // POINTS_PER_PACKET)
+        real = point < count
+        kept = dr.compress(real & (self._gap(at, at, point, node, real) <= dr.gather(Float64, bound, point, real)))
+        point, node = dr.gather(UInt32, point, kept), dr.gather(UInt32, node, kept)
+        point, node = self._descend(at, at, bound, point, node, self.depth - packet_levels)
         pair = dr.arange(UInt32, dr.width(point) * TRIANGLES_PER_LEAF)
         pair_point = dr.gather(UInt32, point, pair // TRIANGLES_PER_LEAF)
         leaf = dr.gather(UInt32, node, pair // TRIANGLES_PER_LEAF) - ((1 << self.depth) - 1)
@@ -132,6 +165,17 @@ class _TriangleTree:
         dr.scatter(nearest, triangle, pair_point, squared == dr.gather(Float64, least, pair_point))
         dr.eval(least, nearest)
         return least, nearest
+
+
+def _packets(at, bound):
+    """Boxes around consecutive runs of POINTS_PER_PACKET points, and the largest bound of each run."""
+    import drjit as dr
+    from drjit.llvm import Float64
+
+    padding = -dr.width(at[0]) % POINTS_PER_PACKET
+    runs = [np.pad(at[axis].numpy(), (0, padding), mode="edge").reshape(-1, POINTS_PER_PACKET) for axis in range(3)]
+    largest = np.pad(bound.numpy(), (0, padding), mode="edge").reshape(-1, POINTS_PER_PACKET).max(axis=1)
+    return [Float64(run.min(axis=1)) for run in runs], [Float64(run.max(axis=1)) for run in runs], Float64(largest)
 
 
 def _point_triangle_squared_distance(p, a, b, c):
