@@ -119,6 +119,8 @@ def part_soup_distribution(config: SamplingConfig, max_faces: int = 10_000, targ
     print(f"{len(paths)} part soups, {len(times)} of up to {max_faces} faces; seconds per mesh (one core, {config.samples} samples):")
     print(f"  median {np.median(times):.2f}, 90th percentile {np.quantile(times, 0.9):.2f}, worst {worst[0]:.2f} ({worst[1]})")
     print(f"  within {target:g} s: {np.mean(times <= target):.1%} ({np.sum(times > target)} meshes over it); {times.sum():.0f} s in all")
+    for over, name in sorted((entry for entry in seconds if entry[0] > target), reverse=True):
+        print(f"  over {target:g} s: {name} {over:.2f}")
 
 
 if __name__ == "__main__":
