@@ -1,7 +1,7 @@
 """Exact distances from points to the nearest of many triangles: a bounded traversal of an AABB tree in Dr.Jit.
 
 The tree is implicit: triangles sorted by the Morton code of their centres,
-four to a leaf, each box the union of the two below it. All points traverse
+two to a leaf, each box the union of the two below it. All points traverse
 it together, level by level (a wavefront): a (point, box) pair is kept while
 the box is within the point's upper bound on its distance, and at the leaves
 the distance to every kept triangle is computed in float64 (the closest
@@ -16,8 +16,8 @@ points that visit every leaf); each point is then bounded by its distance to
 the nearest triangles of the two solved points around it, which is its exact
 distance for most points. libigl's depth-first search, which starts
 without a bound, opens many more boxes next to the long, overlapping slivers
-of CAD meshes: on 250k prepare samples it took 1.84-2.10x as long on four
-such shared meshes, 1.26-1.36x on three others.
+of CAD meshes: on 250k prepare samples it took 2.34-2.61x as long on four
+such shared meshes, 1.62-1.94x on three others.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 
 from .morton_order import morton_code_in_box
 
-TRIANGLES_PER_LEAF = 4
+TRIANGLES_PER_LEAF = 2  # 1.1-1.3x faster than 4, 1.4-1.65x than 8
 POINTS_PER_PACKET = 16  # the upper levels are descended by packets of consecutive points
 POINT_LEVELS = 3  # ... down to 3 levels above the leaves, then point by point
 SOLVED_STRIDE = 16  # each level solves every 16th point of the next one first
@@ -75,7 +75,7 @@ def _distance_to_neighbours_nearest(tree, at, index, nearest, solved_stride):
 
 
 class _TriangleTree:
-    """Triangles in Morton order of their centres, and the boxes of an implicit binary tree over leaves of four."""
+    """Triangles in Morton order of their centres, and the boxes of an implicit binary tree over their leaves."""
 
     def __init__(self, corners: np.ndarray):
         from drjit.llvm import Float64
