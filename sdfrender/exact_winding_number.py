@@ -6,7 +6,8 @@ corners minus p, det = a . n for the triangle normal n = (b - a) x (c - a)
 (computed once per mesh; it carries the orientation, since den is symmetric
 in the corners) and den = |a||b||c| + (a.b)|c| + (a.c)|b| + (b.c)|a|.
 
-The triangles are laid out as strips (:func:`triangle_strips`), where
+The triangles are laid out as strips (:func:`triangle_strips`, over shared
+vertex indices: the mesh loader merges vertices by position), where
 triangle i has corners i, i+1, i+2 of a corner sequence, so each corner's
 |a| (a square root, the costliest step) and the dot products of neighbouring
 corners are computed once for up to three triangles; CAD meshes of long
@@ -80,7 +81,7 @@ def _block_half_solid_angles(data, point):
         den = dr.select((den == 0.0) & (det == 0.0), 1.0, den)  # a point on a corner: atan2(0, 0) = 0, not a zero product
         new_real = real_part * den - imaginary_part * det
         new_imaginary = real_part * det + imaginary_part * den
-        # each factor turns by less than pi, so crossing the negative real axis shows as a change of half plane
+        # each factor turns by at most pi, so crossing the negative real axis shows as a change of half plane
         turns += dr.select((det >= 0.0) & (imaginary_part >= 0.0) & (new_imaginary < 0.0), 1.0, 0.0)
         turns -= dr.select((det < 0.0) & (imaginary_part < 0.0) & (new_imaginary >= 0.0), 1.0, 0.0)
         real_part, imaginary_part = new_real, new_imaginary
