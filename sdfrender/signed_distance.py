@@ -11,7 +11,7 @@ Method (documented in the README, "How signs are computed"):
    AABB tree searched by all points at once with bounds from their
    neighbours (:mod:`sdfrender.nearest_triangle`, Dr.Jit; checked against a
    brute-force search over all triangles and against libigl in the tests);
-   meshes of more than 30k triangles use libigl's tree, faster there.
+   meshes of more than 50k triangles use libigl's tree, faster there.
 3. **Sign.** The generalized winding number w (Jacobson et al. 2013),
    inside where w > 0.5. It is a sum over triangles: the triangles longer
    than a length chosen per mesh are summed exactly in float64
@@ -48,7 +48,7 @@ from .nearest_triangle import nearest_triangle_distance
 
 INSIDE_WINDING_NUMBER = 0.5
 GRID_LEVELS = (8, 16, 32, 64, 128, 256, 512, 1024)  # cells per side of [-1,1]^3, coarse to fine
-WAVEFRONT_MAX_FACES = 30_000  # larger meshes get their distances from libigl (see _ordered_distance)
+WAVEFRONT_MAX_FACES = 50_000  # larger meshes get their distances from libigl (see _ordered_distance)
 FAST_WINDING_NUMBER_BETA = 2.0  # libigl's accuracy factor of the hierarchical winding number
 # seconds on one core here, fitted on the shared meshes (see _cheaper_winding_number):
 EXACT_SECONDS_PER_TRIANGLE, EXACT_SECONDS_PER_PAIR = 84e-6, 3.8e-9  # tracing the kernels; a point and a triangle
@@ -76,8 +76,9 @@ def _ordered_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 
     Up to ``WAVEFRONT_MAX_FACES`` triangles from :mod:`sdfrender.nearest_triangle`
     (1.2-2.6x faster than libigl on the shared meshes of up to 18k faces);
-    on larger meshes from libigl's tree, which was 1.15-1.2x faster there
-    (52k-97k faces: many small triangles lie within the neighbours' bounds)."""
+    on larger meshes from libigl's tree, as fast at 52k faces and 1.09-1.16x
+    faster at 69k-97k (alternating runs: many small triangles lie within the
+    neighbours' bounds)."""
     if len(mesh.faces) <= WAVEFRONT_MAX_FACES:
         return nearest_triangle_distance(mesh.vertices[mesh.faces], points)
     import igl
