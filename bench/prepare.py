@@ -34,6 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sdfrender.exact_winding_number import exact_winding_number  # noqa: E402
+from sdfrender.nearest_triangle import nearest_triangle_distance  # noqa: E402
 from sdfrender.mesh_sources import ShapeSource  # noqa: E402
 from sdfrender.prepare import load_normalized, prepare_shape  # noqa: E402
 from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
@@ -76,7 +77,9 @@ def main() -> None:
     parser.add_argument("--part-soups", action="store_true", help="time the prepare job on every shared part soup")
     args = parser.parse_args()
     config = SamplingConfig()
-    exact_winding_number(np.eye(3), np.array([[0, 1, 2]]), np.zeros((1, 3)))  # compiles its kernel (cached on disk after)
+    warm_up = np.random.default_rng(0).uniform(-1.0, 1.0, (64, 3, 3))  # compile the kernels (cached on disk after),
+    exact_winding_number(warm_up.reshape(-1, 3), np.arange(192).reshape(-1, 3), warm_up[:, 0])  # so that the first
+    nearest_triangle_distance(warm_up, warm_up.reshape(-1, 3))  # mesh is not timed with them
     if args.part_soups:
         return part_soup_distribution(config)
     print(f"one core, {config.samples} samples per mesh; seconds per mesh")

@@ -178,7 +178,7 @@ def _init_worker(threads: int) -> None:
     import drjit as dr
 
     os.environ["IGL_NUM_THREADS"] = str(threads)  # read by libigl on first use
-    dr.set_thread_count(threads)  # the exact winding number's kernels
+    dr.set_thread_count(threads)  # the distance search's and the exact winding number's kernels
 
 
 def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> bool:
