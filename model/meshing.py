@@ -6,9 +6,10 @@ with the same spacing and origin (DeepSDF's own script shifts them by up to
 a voxel). Coarse to fine: the SDF is first evaluated at the corners of blocks
 of ``block`` x ``block`` x ``block`` cells; a block is refined (all its grid
 points evaluated) only where every corner is within the block diagonal (times
-``safety``) of the surface (:func:`surface_blocks`, which the renderer uses
-for empty-space skipping too). A true SDF is 1-Lipschitz, so in every other
-block the farthest corner's ball covers the block, which gets that corner's
+``safety``) of the surface and not all of them, on one side, beyond half of it
+(:func:`surface_blocks`, which the renderer uses for empty-space skipping
+too). A true SDF is 1-Lipschitz, so in every other block the farthest
+corner's ball, or the balls of all corners, cover the block, which gets their
 sign: the mesh is the one a dense evaluation would give (tested), at a
 fraction of the cost.
 """
@@ -57,32 +58,44 @@ def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 4, safety
     return _marching_cubes(volume, axis, evaluations, samples**3)
 
 
-def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_block: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_blocks: tuple[int, ...] = (),
+                   trusted_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray, int]:
     """Which of blocks^3 cubes tiling [-1, 1]^3 may hold surface, from the SDF at their corners.
 
     A block holding a surface point has every corner within one block
     diagonal of it (a true SDF is 1-Lipschitz; ``safety`` allows for learned
     ones), so a block with a corner farther than ``safety`` diagonals is
-    empty and has that corner's sign everywhere. With ``coarse_block`` > 1
-    the corners are found coarse to fine (only near the surface of blocks
-    ``coarse_block`` times larger). Returns (may_hold_surface, sign of the
-    empty blocks, SDF evaluations)."""
+    empty and has that corner's sign everywhere. Every point of a block lies
+    within half a diagonal of some corner, so a block whose corners all have
+    one sign and are all farther than ``safety`` half-diagonals is empty too
+    (4% fewer evaluations for a 128^3 mesh of a trained DeepSDF, the same
+    mesh). With ``coarse_blocks`` (e.g. (2, 2)) the corners are found coarse
+    to fine: only near the surface of blocks that many times larger, those
+    found the same way. Values beyond ``trusted_distance`` count as that
+    distance: a learned SDF is one only up to its training clamp, beyond
+    which it may overestimate. Returns (may_hold_surface, sign of the empty
+    blocks, SDF evaluations)."""
     axis = grid_coordinates(blocks)
-    if coarse_block > 1:
-        corners, evaluations = _coarse_to_fine_volume(sdf, axis, coarse_block, safety)
+    if coarse_blocks:
+        corners, evaluations = _coarse_to_fine_volume(sdf, axis, coarse_blocks[0], safety, coarse_blocks[1:], trusted_distance)
     else:
         corners = _evaluate(sdf, _points(axis, axis, axis)).reshape((blocks + 1,) * 3)
         evaluations = corners.size
+    corners = np.clip(corners, -trusted_distance, trusted_distance)
     diagonal = np.sqrt(3.0) * (axis[1] - axis[0])
     stacked = np.stack([corners[dx:blocks + dx, dy:blocks + dy, dz:blocks + dz]
                         for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
     farthest = np.take_along_axis(stacked, np.abs(stacked).argmax(axis=0)[None], axis=0)[0]
-    return np.abs(farthest) <= safety * diagonal, np.where(farthest < 0, -1.0, 1.0), evaluations
+    nearest = np.abs(stacked).min(axis=0)
+    one_sign = (stacked > 0).all(axis=0) | (stacked < 0).all(axis=0)
+    empty = (np.abs(farthest) > safety * diagonal) | (one_sign & (nearest > safety * diagonal / 2))
+    return ~empty, np.where(farthest < 0, -1.0, 1.0), evaluations
 
 
-def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safety: float):
+def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safety: float,
+                           coarser_blocks: tuple[int, ...] = (), trusted_distance: float = np.inf):
     samples = len(axis)
-    refine, sign, coarse_evaluations = surface_blocks(sdf, (samples - 1) // block, safety)
+    refine, sign, coarse_evaluations = surface_blocks(sdf, (samples - 1) // block, safety, coarser_blocks, trusted_distance)
     diagonal = np.sqrt(3.0) * (axis[block] - axis[0])
     volume = np.repeat(np.repeat(np.repeat(sign, block, 0), block, 1), block, 2)
     volume = np.pad(volume, ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)

@@ -4,8 +4,10 @@ A learned SDF is only a distance up to its training clamp (0.1 for DeepSDF),
 so plain sphere tracing crosses empty space in steps of at most 0.1, and
 most of a frame's evaluations go to rays that never come near the shape.
 Once per shape, :func:`model.meshing.surface_blocks` classifies 128^3 blocks
-of [-1, 1]^3 from the SDF at their corners, found coarse to fine as the
-meshing does (corners of 64^3 blocks first, then only near the surface).
+of [-1, 1]^3 from the SDF at their corners, found coarse to fine (corners of
+32^3 blocks first, then of 64^3 and 128^3 blocks only near the surface; the
+same blocks as from 64^3 first, from 2.1-2.3x fewer evaluations on trained
+airplanes), with values beyond the training clamp counted as the clamp.
 For every empty block the chessboard distance k (in blocks) to the nearest
 block that may hold surface is stored; a point in that block can move
 ``(k - 1) * block_size`` in any direction, or to the block's exit along the
@@ -19,6 +21,7 @@ import drjit as dr
 import numpy as np
 
 MIN_ADVANCE = 1e-5  # unit-sphere units; the least step of the empty-space walk
+TRUSTED_DISTANCE = 0.1  # a learned SDF is a distance only up to its training clamp (DeepSDF's delta)
 
 
 class EmptySpaceGrid:
@@ -39,11 +42,12 @@ class EmptySpaceGrid:
         self.clearance = mi.Float(np.ascontiguousarray(distance, np.float32).ravel())
 
     @classmethod
-    def from_sdf(cls, sdf, blocks: int = 128, safety: float = 1.5) -> "EmptySpaceGrid":
+    def from_sdf(cls, sdf, blocks: int = 128, safety: float = 1.5, coarse_blocks: tuple[int, ...] = (2, 2),
+                 trusted_distance: float = TRUSTED_DISTANCE) -> "EmptySpaceGrid":
         """``sdf``: (N, 3) float32 numpy points -> (N,) values."""
         from model.meshing import surface_blocks
 
-        may_hold_surface, _, evaluations = surface_blocks(sdf, blocks, safety, coarse_block=2)
+        may_hold_surface, _, evaluations = surface_blocks(sdf, blocks, safety, coarse_blocks, trusted_distance)
         return cls(may_hold_surface, evaluations)
 
     def _block(self, points):

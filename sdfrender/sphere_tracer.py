@@ -14,7 +14,13 @@ compacted with ``dr.compress``):
    al. 2014, "Enhanced Sphere Tracing"): where an over-relaxed step was
    longer than the plain one and the unbounding spheres of its two samples
    do not overlap, the ray steps back and goes on with w = 1, so rays
-   grazing a surface need far fewer steps. A ray whose SDF falls along it
+   grazing a surface need far fewer steps. The first step from a sample
+   with none just before it (where a ray enters the sphere or leaves the
+   empty-space walk) is plain: most rays that hit come in steeply there,
+   and where f falls by more than 2 / (0.9 w) - 1 (0.39) per unit along the
+   ray an over-relaxed step lands so close to the surface that the two
+   spheres leave a gap and the ray has to step back (a plain first step made 7-13% fewer evaluations per frame on the
+   trained DeepSDFs measured; README, Benchmarks). A ray whose SDF falls along it
    also takes the secant step to where the line through its last two
    samples crosses zero, plus half a minimum step, capped at
    ``max_secant_step``: near the surface, where sphere steps shrink to the
@@ -170,7 +176,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         base_t, base_f = dr.select(failed, t_before, t), dr.select(failed, f_before, f)
         sphere_step = settings.step_factor * dr.minimum(base_f, settings.max_step)
         plain_step = dr.maximum(sphere_step, settings.min_step)
-        relaxed_step = dr.maximum(relax * sphere_step, settings.min_step)
+        relaxed_step = dr.maximum(dr.select(adjacent, relax, 1.0) * sphere_step, settings.min_step)
         slope = (f_before - f) / (t - t_before)  # how fast the SDF falls along the ray
         secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
         secant = ~failed & adjacent & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)

@@ -37,6 +37,32 @@ def test_coarse_to_fine_gives_the_dense_mesh_with_few_evaluations(sdf):
     assert fine.evaluations < 0.2 * dense.evaluations
 
 
+
+BLOCK_CENTRE = -1.0 + (np.array([70, 60, 64]) + 0.5) * 2.0 / 128  # the centre of one of 128^3 blocks
+
+
+@pytest.mark.parametrize("coarse_blocks", [(), (2,), (2, 2)])
+@pytest.mark.parametrize("radius, centre", [(0.6, (0.1, -0.05, 0.0)), (0.005, BLOCK_CENTRE)], ids=["sphere", "speck"])
+def test_surface_blocks_keep_every_block_the_surface_passes_through(coarse_blocks, radius, centre):
+    """Coarse to fine and with values trusted only up to 0.1 (as the renderer's 128^3 grid), no block
+    a sphere's surface crosses is called empty, not even for a speck inside one block whose corners
+    all lie outside it; each coarser level saves evaluations (at 32^3 blocks only the test of all
+    corners beyond 1.5 half-diagonals, 0.081, stays within 0.1)."""
+    from model.meshing import grid_coordinates, surface_blocks
+
+    centre, blocks = np.asarray(centre), 128
+    low = grid_coordinates(blocks)[:-1]
+    gap = [np.maximum(np.maximum(c - (low + 2.0 / blocks), low - c), 0.0) for c in centre]  # block-to-centre per axis
+    reach = [np.maximum(np.abs(low - c), np.abs(low + 2.0 / blocks - c)) for c in centre]
+    nearest = np.sqrt(gap[0][:, None, None] ** 2 + gap[1][None, :, None] ** 2 + gap[2][None, None, :] ** 2)
+    farthest = np.sqrt(reach[0][:, None, None] ** 2 + reach[1][None, :, None] ** 2 + reach[2][None, None, :] ** 2)
+    crossed = (nearest <= radius) & (farthest >= radius)
+    may_hold, _, evaluations = surface_blocks(sphere(radius, centre), blocks, 1.5, coarse_blocks, trusted_distance=0.1)
+    assert crossed.any() and may_hold[crossed].all()
+    assert may_hold.sum() < max(2.5 * crossed.sum(), 64)
+    assert evaluations < {(): 1.01, (2,): 0.25, (2, 2): 0.15}[coarse_blocks] * (blocks + 1) ** 3
+
+
 def test_no_surface_is_a_result_not_a_crash():
     result = extract_mesh(lambda p: np.full(len(p), 0.5), 32)
     assert result.status == "no_surface" and "every grid point is outside" in result.message

@@ -74,17 +74,26 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
 
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
 def test_secant_steps_change_nothing_but_the_cost(shape):
-    """Secant steps near the surface (off when capped at 0) give the same image from fewer evaluations."""
+    """Secant steps near the surface (off when capped at 0) give the same image from fewer evaluations.
+
+    Depths agree to 1e-5 wherever a ray meets the surface at more than 3 degrees; on rays grazing it
+    refinement stops at |f| < refine_tolerance, which leaves the depth uncertain by that over the cosine."""
     from sdfrender.empty_space import EmptySpaceGrid
     from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+    from sdfrender.sphere_tracer import TraceSettings
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
     grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
     sphere_steps = trace_view(sdf, rig, 2, grid, max_secant_step=0.0)
     secant_steps = trace_view(sdf, rig, 2, grid)
-    assert (sphere_steps.image.hit == secant_steps.image.hit).all()
-    assert np.abs(sphere_steps.image.depth - secant_steps.image.depth).max() < 1e-5
+    hit = secant_steps.image.hit
+    assert (sphere_steps.image.hit == hit).all()
+    _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(2)))
+    cosine = np.abs((secant_steps.image.normals * np.array(directions).T.reshape(128, 128, 3)).sum(-1))[hit]
+    difference = np.abs(sphere_steps.image.depth - secant_steps.image.depth)[hit]
+    assert difference[cosine > np.sin(np.radians(3))].max() < 1e-5
+    assert (difference < TraceSettings().refine_tolerance / cosine).all()
     assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
