@@ -28,6 +28,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .encoding import point_linear
+
 
 class AttentionConditioner(nn.Module):
     def __init__(self, form: str, latent_size: int, feature_size: int, tokens: int, width: int, heads: int):
@@ -52,12 +54,12 @@ class AttentionConditioner(nn.Module):
         z = latent.unflatten(-1, (self.tokens, -1))
         weight_z, weight_f = self.to_token.weight.split([z.shape[-1], features.shape[-1]], dim=1)
         # W [z_k, f] + b + e_k as W_z z_k + (W_f f + b + e_k): a global code's part once per shape
-        tokens = F.linear(z, weight_z) + (F.linear(features, weight_f, self.to_token.bias)[..., None, :] + self.token_embedding)
+        tokens = F.linear(z, weight_z) + (point_linear(features, weight_f, self.to_token.bias)[..., None, :] + self.token_embedding)
         tokens = tokens.reshape(-1, self.tokens, self.output_size)
         if self.form in ("self", "single_token"):
             query = tokens
         elif self.form == "cross_coords":
-            query = self.to_query(features).reshape(-1, 1, self.output_size)
+            query = point_linear(features, self.to_query.weight, self.to_query.bias).reshape(-1, 1, self.output_size)
         else:
             query = self.to_query(z).expand(*batch_shape, -1, -1).reshape(-1, self.tokens, self.output_size)
         attended = self._attend_mean(self.norm_query(query), self.norm_tokens(tokens))

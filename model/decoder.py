@@ -25,6 +25,7 @@ from torch.nn import functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
 from .dropout import ReluDropout
+from .encoding import is_finer, split_finer
 
 
 class DeepSDFDecoder(nn.Module):
@@ -82,18 +83,22 @@ def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Te
 
 def _joined_linear(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> torch.Tensor:
     """linear(cat(parts), weight, bias) for parts (B, P or 1, width): the parts given per point
-    share one matmul; a part given once per shape (B, 1, width) joins the bias, added inside the matmul."""
+    share one matmul, the encoded point to its own precision where it is finer than the weights'
+    (bf16 inference; ``model.encoding.split_finer``); a part given once per shape (B, 1, width)
+    joins the bias, added inside the matmul."""
     points = max(part.shape[-2] for part in parts)
     columns = weight.split([part.shape[-1] for part in parts], dim=1)
     shared = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] < points]
-    varying = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
+    varying = [(split_finer(part, weight.dtype), torch.cat([part_weight, part_weight], dim=1)) if is_finer(part, weight)
+               else (part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
     # joined in the narrowest dtype among them (bf16 under autocast), which the matmul computes in anyway
     dtype = min((part.dtype for part, _ in varying), key=lambda dtype: torch.finfo(dtype).bits)
     inputs = torch.cat([part.to(dtype) for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
     varying_weight = torch.cat([part_weight for _, part_weight in varying], dim=1) if len(varying) > 1 else varying[0][1]
     if not shared:
         return F.linear(inputs, varying_weight, bias)
-    # the per-shape term in the weights' precision (under bf16 autocast a matmul would round it
-    # before it joins the bias); it is B x width products, not B x P
-    shape_bias = bias + sum((part[..., None, :] * part_weight).sum(dim=-1) for part, part_weight in shared)
-    return torch.baddbmm(shape_bias, inputs, varying_weight.t().expand(len(inputs), -1, -1))
+    # the per-shape term in at least fp32 (a bf16 sum of 256 products, or under bf16 autocast a
+    # matmul, would round it before it joins the bias); it is B x width products, not B x P
+    wide = torch.promote_types(weight.dtype, torch.float32)
+    shape_bias = bias.to(wide) + sum((part.to(wide)[..., None, :] * part_weight.to(wide)).sum(dim=-1) for part, part_weight in shared)
+    return torch.baddbmm(shape_bias.to(varying_weight.dtype), inputs, varying_weight.t().expand(len(inputs), -1, -1))

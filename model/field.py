@@ -37,9 +37,10 @@ class ShapeField:
         self.dtype = next(model.parameters()).dtype
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        """points (N, 3) -> sdf (N,); differentiable with respect to the points."""
+        """points (N, 3) -> sdf (N,); differentiable with respect to the points, which stay in
+        float32 (or wider) in a bf16 field (model.encoding)."""
         index = torch.tensor([self.shape_index], device=points.device)
-        return self.model(points[None].to(self.dtype), index)[0]
+        return self.model(points[None].to(torch.promote_types(self.dtype, torch.float32)), index)[0]
 
     def for_inference(self, dtype: torch.dtype = torch.float32) -> "ShapeField":
         """A copy for fast repeated evaluation: the same function, built without weight norm

@@ -15,6 +15,8 @@ import math
 import torch
 from torch import nn
 
+from .encoding import is_finer, split_finer
+
 
 class ShapeCodes(nn.Module):
     def __init__(self, count: int, latent_size: int, init_std: float, max_norm: float,
@@ -46,7 +48,10 @@ class ShapeCodes(nn.Module):
         z = self.latent(shape_index)[:, None, :]
         if not self.local:
             return z
-        hidden = torch.relu(torch.baddbmm(self.b1[shape_index], features, self.w1[shape_index]))
+        w1 = self.w1[shape_index]
+        if is_finer(features, w1):  # bf16 inference: the point to its own precision (model.encoding)
+            features, w1 = split_finer(features, w1.dtype), torch.cat([w1, w1], dim=1)
+        hidden = torch.relu(torch.baddbmm(self.b1[shape_index], features, w1))
         return z + torch.baddbmm(self.b2[shape_index], hidden, self.w2[shape_index])
 
     def regularization(self, shape_index: torch.Tensor) -> torch.Tensor:

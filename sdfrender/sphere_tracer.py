@@ -74,8 +74,8 @@ class TraceSettings:
     refine_steps: int = 4
     refine_tolerance: float = 2e-5  # refinement stops where |f| is below this; a Newton step finishes
     # (tight enough that evaluators of different marching precision end at the same points)
-    precise_band: float = 3e-3  # imprecise (bf16) marching values below this are evaluated again precisely;
-    # the largest bf16 error near the surface measured on trained DeepSDFs was 1.6e-3 (bench/render.py prints it)
+    precise_band: float = 1e-3  # imprecise (bf16) marching values below this are evaluated again precisely; the
+    # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (README)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
 
     def precise_band_of(self, evaluator) -> float:

@@ -215,3 +215,30 @@ def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(
     assert chunked.shape == (1000,) and chunked.dtype == torch.float32
     assert sizes[:4] == [-(-n // multiple) * multiple for n in (300, 300, 300, 100)]
     assert torch.allclose(chunked[::97], one_by_one, atol=1e-2 if dtype == torch.bfloat16 else 1e-6)
+
+
+def test_bf16_inference_does_not_round_the_points():
+    """bf16 inference multiplies the encoded point in fp32 precision (model.encoding.split_finer):
+    near the surface of the shipped trained model its error against fp32 is well below that of the
+    same bf16 field given points rounded to bf16, which move by up to 2e-3 at a coordinate of 0.5."""
+    from model.checkpoint import load_trained
+    from sdfrender.shipped_default import SHIPPED_EXPERIMENT
+
+    model, _, _ = load_trained(SHIPPED_EXPERIMENT)
+    fp32, bf16 = (ShapeField(model, 0).for_inference(dtype) for dtype in (torch.float32, torch.bfloat16))
+    batch = points(65536)
+    with torch.no_grad():
+        exact = fp32.in_chunks(batch, 4096)
+        near = exact.abs() < 0.05
+        error = (bf16.in_chunks(batch, 4096) - exact)[near].abs()
+        error_of_rounded_points = (bf16.in_chunks(batch.to(torch.bfloat16).float(), 4096) - exact)[near].abs()
+    assert near.sum() > 1000
+    assert error.mean() < 0.5 * error_of_rounded_points.mean() and error.max() < 0.6 * error_of_rounded_points.max()
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_bf16_inference_of_every_variant_takes_fp32_points(variant):
+    fp32, bf16 = (ShapeField(build(variant), 1).for_inference(dtype) for dtype in (torch.float32, torch.bfloat16))
+    batch = points(512)
+    with torch.no_grad():
+        assert (bf16(batch).float() - fp32(batch)).abs().max() < 1e-2  # a few bf16 rounding steps
