@@ -6,7 +6,8 @@ width, so widths stay constant), weight norm and dropout on hidden layers,
 a plain linear output layer and tanh. Dropout's 1/(1-p) scaling is applied
 to the weights that read a dropped-out layer (``ReluDropout``); in bf16
 inference on the CPU a hidden layer's matmul, bias and ReLU are one oneDNN
-call (``_fuses_bias_and_relu``). With input
+call (``_fuses_bias_and_relu``), and in fp32 inference where that call is
+the faster on this CPU (timed once per layer shape). With input
 259 (latent 256 + xyz), 8 x 512 and latent_in (4,) it has 1,843,195
 parameters.
 
@@ -18,6 +19,9 @@ it is neither copied to every point nor multiplied at every point.
 """
 
 from __future__ import annotations
+
+import functools
+import time
 
 import torch
 from torch import nn
@@ -66,10 +70,35 @@ _LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torc
 
 
 def _fuses_bias_and_relu(x: torch.Tensor, weight: torch.Tensor, relu_dropout: ReluDropout) -> bool:
-    """Whether a hidden layer runs as one oneDNN call: bf16 inference on the CPU (no autograd
-    graph, no dropout), where it made SDF calls 1.17-1.27x faster here with the same values."""
-    return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == weight.dtype == torch.bfloat16
-            and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and x.requires_grad))
+    """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no autograd graph, no
+    dropout) in bf16, where it made SDF calls 1.17-1.27x faster with the same values, or in fp32
+    where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD EPYC (values within
+    2e-7), slower on an Intel CPU with AMX (README, Benchmarks)."""
+    return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == weight.dtype
+            and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and x.requires_grad)
+            and (x.dtype == torch.bfloat16 or _fused_is_faster(x.dtype, tuple(weight.shape))))
+
+
+@functools.cache
+def _fused_is_faster(dtype: torch.dtype, shape: tuple[int, int]) -> bool:
+    """Whether the fused call beats addmm and an in-place ReLU on this CPU for a layer of this
+    shape: the best of 5 calls of each on 2048 points, once per process."""
+    x, weight, bias = torch.rand(2048, shape[1], dtype=dtype), torch.rand(shape, dtype=dtype), torch.rand(shape[0], dtype=dtype)
+
+    def best(call) -> float:
+        call()
+        return min(_seconds(call) for _ in range(5))
+
+    with torch.no_grad():
+        fused = best(lambda: _LINEAR_POINTWISE(x, weight, bias, "relu", [], ""))
+        plain = best(lambda: torch.relu_(torch.addmm(bias, x, weight.t())))
+    return fused < plain
+
+
+def _seconds(call) -> float:
+    start = time.perf_counter()
+    call()
+    return time.perf_counter() - start
 
 
 def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:

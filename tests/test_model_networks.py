@@ -202,6 +202,37 @@ def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values
     assert (fused_values - plain_values).abs().max() <= 1e-2  # at most a bf16 rounding step apart
 
 
+@pytest.mark.parametrize("faster", [True, False])
+def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch, faster):
+    import model.decoder as decoder
+
+    if decoder._LINEAR_POINTWISE is None:
+        pytest.skip("this torch has no oneDNN fused linear")
+    field = ShapeField(build("pe"), 1).for_inference(torch.float32)
+    calls, timed = [], []
+    fused = decoder._LINEAR_POINTWISE
+    monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", lambda *args: calls.append(1) or fused(*args))
+    monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: timed.append(shape) or faster)
+    batch = points(512)
+    with torch.no_grad():
+        values = field(batch)
+        monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", None)
+        plain_values = field(batch)
+    assert len(calls) == (2 if faster else 0) and timed == [(11, 64), (64, 64)]  # the two that neither read the input nor are last
+    assert (values - plain_values).abs().max() <= 1e-6
+
+
+def test_the_fused_layer_choice_is_timed_once_per_shape():
+    import model.decoder as decoder
+
+    if decoder._LINEAR_POINTWISE is None:
+        pytest.skip("this torch has no oneDNN fused linear")
+    decoder._fused_is_faster.cache_clear()
+    choice = decoder._fused_is_faster(torch.float32, (64, 64))
+    assert isinstance(choice, bool) and decoder._fused_is_faster(torch.float32, (64, 64)) is choice
+    assert decoder._fused_is_faster.cache_info().misses == 1
+
+
 @pytest.mark.parametrize(("dtype", "multiple"), [(torch.bfloat16, BF16_BATCH_MULTIPLE), (torch.float32, 1)])
 def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(dtype, multiple):
     field = ShapeField(build("self_pe"), 1).for_inference(dtype)
