@@ -83,7 +83,8 @@ def _fuses_bias_and_relu(x: torch.Tensor, weight: torch.Tensor, relu_dropout: Re
 def _fused_is_faster(dtype: torch.dtype, shape: tuple[int, int]) -> bool:
     """Whether the fused call beats addmm and an in-place ReLU on this CPU for a layer of this
     shape: the best of 5 calls of each on 2048 points, once per process."""
-    x, weight, bias = torch.rand(2048, shape[1], dtype=dtype), torch.rand(shape, dtype=dtype), torch.rand(shape[0], dtype=dtype)
+    generator = torch.Generator().manual_seed(0)  # leaves the global random state alone
+    x, weight, bias = (torch.rand(size, generator=generator, dtype=dtype) for size in ((2048, shape[1]), shape, (shape[0],)))
 
     def best(call) -> float:
         call()
