@@ -21,7 +21,7 @@ it is neither copied to every point nor multiplied at every point.
 from __future__ import annotations
 
 import functools
-import time
+import timeit
 
 import torch
 from torch import nn
@@ -29,7 +29,7 @@ from torch.nn import functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
 from .dropout import ReluDropout
-from .encoding import is_finer, split_finer
+from .encoding import finer_point
 
 
 class DeepSDFDecoder(nn.Module):
@@ -87,19 +87,13 @@ def _fused_is_faster(dtype: torch.dtype, shape: tuple[int, int]) -> bool:
     x, weight, bias = (torch.rand(size, generator=generator, dtype=dtype) for size in ((2048, shape[1]), shape, (shape[0],)))
 
     def best(call) -> float:
-        call()
-        return min(_seconds(call) for _ in range(5))
+        call()  # the first call builds the kernel
+        return min(timeit.repeat(call, number=1, repeat=5))
 
     with torch.no_grad():
         fused = best(lambda: _LINEAR_POINTWISE(x, weight, bias, "relu", [], ""))
         plain = best(lambda: torch.relu_(torch.addmm(bias, x, weight.t())))
     return fused < plain
-
-
-def _seconds(call) -> float:
-    start = time.perf_counter()
-    call()
-    return time.perf_counter() - start
 
 
 def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:
@@ -114,13 +108,12 @@ def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Te
 def _joined_linear(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> torch.Tensor:
     """linear(cat(parts), weight, bias) for parts (B, P or 1, width): the parts given per point
     share one matmul, the encoded point to its own precision where it is finer than the weights'
-    (bf16 inference; ``model.encoding.split_finer``); a part given once per shape (B, 1, width)
+    (bf16 inference; ``model.encoding.finer_point``); a part given once per shape (B, 1, width)
     joins the bias, added inside the matmul."""
     points = max(part.shape[-2] for part in parts)
     columns = weight.split([part.shape[-1] for part in parts], dim=1)
     shared = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] < points]
-    varying = [(split_finer(part, weight.dtype), torch.cat([part_weight, part_weight], dim=1)) if is_finer(part, weight)
-               else (part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
+    varying = [finer_point(part, part_weight, dim=1) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
     # joined in the narrowest dtype among them (bf16 under autocast), which the matmul computes in anyway
     dtype = min((part.dtype for part, _ in varying), key=lambda dtype: torch.finfo(dtype).bits)
     inputs = torch.cat([part.to(dtype) for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]

@@ -43,20 +43,18 @@ class PositionalEncoding(nn.Module):
 
 def point_linear(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """``F.linear`` of encoded points, to their own precision where it is finer than the weights'
-    (bf16 inference; :func:`split_finer`), in the weights' dtype."""
-    if not is_finer(features, weight):
-        return F.linear(features, weight, bias)
-    return F.linear(split_finer(features, weight.dtype), torch.cat([weight, weight], dim=-1), bias)
+    (bf16 inference; :func:`finer_point`), in the weights' dtype."""
+    return F.linear(*finer_point(features, weight, dim=1), bias)
 
 
-def is_finer(features: torch.Tensor, weight: torch.Tensor) -> bool:
-    return torch.finfo(features.dtype).bits > torch.finfo(weight.dtype).bits
-
-
-def split_finer(features: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """(..., F) features -> (..., 2F) in ``dtype``: a high and a low part that sum to the features
-    within about twice ``dtype``'s significant bits (bf16: 16), so that a matmul in ``dtype`` with
-    the weights' columns twice sees the point to about 1e-5 instead of 4e-3 relative, at the cost
-    of F more columns."""
-    high = features.to(dtype)
-    return torch.cat([high, (features - high.to(features.dtype)).to(dtype)], dim=-1)
+def finer_point(features: torch.Tensor, weight: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Features and the weight (its input columns along ``dim``) for a matmul in the weights' dtype
+    that sees the features to their own precision: where they are finer (fp32 points in bf16
+    inference), a high and a low part of each feature in the weights' dtype, summing to it within
+    about twice that dtype's significant bits (bf16: 16, so about 1e-5 instead of 4e-3 relative),
+    and the weight's columns twice; otherwise both as they are."""
+    if torch.finfo(features.dtype).bits <= torch.finfo(weight.dtype).bits:
+        return features, weight
+    high = features.to(weight.dtype)
+    low = (features - high.to(features.dtype)).to(weight.dtype)
+    return torch.cat([high, low], dim=-1), torch.cat([weight, weight], dim=dim)

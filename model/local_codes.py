@@ -15,7 +15,7 @@ import math
 import torch
 from torch import nn
 
-from .encoding import is_finer, split_finer
+from .encoding import finer_point
 
 
 class ShapeCodes(nn.Module):
@@ -48,9 +48,7 @@ class ShapeCodes(nn.Module):
         z = self.latent(shape_index)[:, None, :]
         if not self.local:
             return z
-        w1 = self.w1[shape_index]
-        if is_finer(features, w1):  # bf16 inference: the point to its own precision (model.encoding)
-            features, w1 = split_finer(features, w1.dtype), torch.cat([w1, w1], dim=1)
+        features, w1 = finer_point(features, self.w1[shape_index], dim=1)  # bf16 inference: the point to its precision
         hidden = torch.relu(torch.baddbmm(self.b1[shape_index], features, w1))
         return z + torch.baddbmm(self.b2[shape_index], hidden, self.w2[shape_index])
 

@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
+from .empty_space import TRUSTED_DISTANCE
 from .render_images import DepthNormals
 
 
@@ -66,7 +67,7 @@ from .render_images import DepthNormals
 class TraceSettings:
     max_steps: int = 128
     step_factor: float = 0.9
-    max_step: float = 0.1
+    max_step: float = TRUSTED_DISTANCE  # the training clamp, beyond which a learned SDF may overestimate
     min_step: float = 4e-3
     over_relaxation: float = 1.6
     max_secant_step: float = 3.2e-2  # 8 minimum steps

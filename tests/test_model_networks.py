@@ -249,7 +249,7 @@ def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(
 
 
 def test_bf16_inference_does_not_round_the_points():
-    """bf16 inference multiplies the encoded point in fp32 precision (model.encoding.split_finer):
+    """bf16 inference multiplies the encoded point in fp32 precision (model.encoding.finer_point):
     near the surface of the shipped trained model its error against fp32 is well below that of the
     same bf16 field given points rounded to bf16, which move by up to 2e-3 at a coordinate of 0.5."""
     from model.checkpoint import load_trained
