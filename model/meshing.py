@@ -17,7 +17,7 @@ fraction of the cost.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -58,8 +58,18 @@ def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 4, safety
     return _marching_cubes(volume, axis, evaluations, samples**3)
 
 
+class SurfaceBlocks(NamedTuple):
+    """Which blocks may hold surface, the sign of the empty ones, and the SDF at their corners."""
+
+    may_hold_surface: np.ndarray  # (B, B, B) bool
+    sign: np.ndarray              # (B, B, B) +1 or -1, meaningful where the block is empty
+    corners: np.ndarray           # (B + 1,)^3 SDF at the block corners, clipped to the trusted distance; exact
+    #                               evaluations at every corner of a block that may hold surface
+    evaluations: int
+
+
 def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_blocks: tuple[int, ...] = (),
-                   trusted_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray, int]:
+                   trusted_distance: float = np.inf) -> SurfaceBlocks:
     """Which of blocks^3 cubes tiling [-1, 1]^3 may hold surface, from the SDF at their corners.
 
     A block holding a surface point has every corner within one block
@@ -73,8 +83,7 @@ def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_bl
     to fine: only near the surface of blocks that many times larger, those
     found the same way. Values beyond ``trusted_distance`` count as that
     distance: a learned SDF is one only up to its training clamp, beyond
-    which it may overestimate. Returns (may_hold_surface, sign of the empty
-    blocks, SDF evaluations)."""
+    which it may overestimate."""
     axis = grid_coordinates(blocks)
     if coarse_blocks:
         corners, evaluations = _coarse_to_fine_volume(sdf, axis, coarse_blocks[0], safety, coarse_blocks[1:], trusted_distance)
@@ -89,13 +98,13 @@ def surface_blocks(sdf: SDFFunction, blocks: int, safety: float = 1.5, coarse_bl
     nearest = np.abs(stacked).min(axis=0)
     one_sign = (stacked > 0).all(axis=0) | (stacked < 0).all(axis=0)
     empty = (np.abs(farthest) > safety * diagonal) | (one_sign & (nearest > safety * diagonal / 2))
-    return ~empty, np.where(farthest < 0, -1.0, 1.0), evaluations
+    return SurfaceBlocks(~empty, np.where(farthest < 0, -1.0, 1.0), corners, evaluations)
 
 
 def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safety: float,
                            coarser_blocks: tuple[int, ...] = (), trusted_distance: float = np.inf):
     samples = len(axis)
-    refine, sign, coarse_evaluations = surface_blocks(sdf, (samples - 1) // block, safety, coarser_blocks, trusted_distance)
+    refine, sign, _, coarse_evaluations = surface_blocks(sdf, (samples - 1) // block, safety, coarser_blocks, trusted_distance)
     diagonal = np.sqrt(3.0) * (axis[block] - axis[0])
     volume = np.repeat(np.repeat(np.repeat(sign, block, 0), block, 1), block, 2)
     volume = np.pad(volume, ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)

@@ -149,7 +149,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
             break
         o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
         if empty_space is not None:
-            advanced = empty_space.advance(o, d, t, far)
+            advanced = empty_space.advance(o, d, t, far, settings.step_factor, settings.min_step)
             f_before = dr.select(advanced > t, dr.inf, f_before)  # the last sample is not adjacent any more
             t = advanced
             live = dr.compress(t < far)

@@ -57,10 +57,38 @@ def test_surface_blocks_keep_every_block_the_surface_passes_through(coarse_block
     nearest = np.sqrt(gap[0][:, None, None] ** 2 + gap[1][None, :, None] ** 2 + gap[2][None, None, :] ** 2)
     farthest = np.sqrt(reach[0][:, None, None] ** 2 + reach[1][None, :, None] ** 2 + reach[2][None, None, :] ** 2)
     crossed = (nearest <= radius) & (farthest >= radius)
-    may_hold, _, evaluations = surface_blocks(sphere(radius, centre), blocks, 1.5, coarse_blocks, trusted_distance=0.1)
+    may_hold, _, _, evaluations = surface_blocks(sphere(radius, centre), blocks, 1.5, coarse_blocks, trusted_distance=0.1)
     assert crossed.any() and may_hold[crossed].all()
     assert may_hold.sum() < max(2.5 * crossed.sum(), 64)
     assert evaluations < {(): 1.01, (2,): 0.25, (2, 2): 0.15}[coarse_blocks] * (blocks + 1) ** 3
+
+
+@pytest.mark.parametrize("coarse_blocks", [(), (2,), (2, 2)])
+def test_every_corner_of_a_block_that_may_hold_surface_is_an_evaluated_value(coarse_blocks):
+    """The renderer bounds free space inside such blocks from their corner values, so none of them may be
+    a coarse level's stand-in; values beyond the trusted distance are clipped to it."""
+    from model.meshing import grid_coordinates, surface_blocks
+
+    blocks, seen = 64, []
+    exact = sphere(0.6, (0.1, -0.05, 0.0))
+
+    def recording(points):
+        seen.append(points.copy())
+        return exact(points)
+
+    found = surface_blocks(recording, blocks, 1.5, coarse_blocks, trusted_distance=0.1)
+    axis = grid_coordinates(blocks)
+    evaluated = np.zeros((blocks + 1,) * 3, bool)
+    index = np.rint((np.concatenate(seen) + 1.0) / (axis[1] - axis[0])).astype(int)
+    evaluated[tuple(index.T)] = True
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                corner = evaluated[dx:blocks + dx, dy:blocks + dy, dz:blocks + dz]
+                assert corner[found.may_hold_surface].all()
+    points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    truth = np.clip(exact(points), -0.1, 0.1).reshape((blocks + 1,) * 3)
+    assert np.allclose(found.corners[evaluated], truth[evaluated], atol=1e-6)
 
 
 def test_no_surface_is_a_result_not_a_crash():

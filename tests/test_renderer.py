@@ -73,6 +73,45 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_the_corner_bound_never_exceeds_the_free_space(shape):
+    """Inside blocks that may hold surface the walk moves by max_c(0.9 f(c) - |p - c|), which for an
+    exact SDF is at most the distance to the surface (a mix-up of the corners' order would break it)."""
+    import drjit as dr
+
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    points = np.random.default_rng(0).uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
+    at = mi.Vector3f(points.T)
+    cell, index = grid._block(at)
+    occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
+    bound = np.array(grid._corner_bound(at, cell, 0.9))
+    distance = np.abs(evaluate_numpy(sdf, points))
+    assert occupied.sum() > 1000 and (bound[occupied] > 0.01).any()
+    assert (bound[occupied] <= distance[occupied] + 1e-6).all()
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_the_corner_bound_changes_nothing_but_the_cost(shape):
+    """With the corner values hidden (zero: no bound) rays evaluate the SDF as soon as they reach a block
+    that may hold surface; with them, the same image from fewer evaluations."""
+    from model.meshing import surface_blocks
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    found = surface_blocks(lambda points: evaluate_numpy(sdf, points), 128, 1.5, (2, 2), 0.1)
+    bounded = trace_view(sdf, rig, 2, EmptySpaceGrid(found.may_hold_surface, found.corners, 0))
+    unbounded = trace_view(sdf, rig, 2, EmptySpaceGrid(found.may_hold_surface, np.zeros_like(found.corners), 0))
+    assert (bounded.image.hit == unbounded.image.hit).all()
+    assert np.abs(bounded.image.depth - unbounded.image.depth).max() < 1e-4
+    assert bounded.evaluations < 0.85 * unbounded.evaluations
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
 def test_secant_steps_change_nothing_but_the_cost(shape):
     """Secant steps near the surface (off when capped at 0) give the same image from fewer evaluations.
 
@@ -160,10 +199,10 @@ use_backend()
 from sdfrender.empty_space import EmptySpaceGrid
 occupied = np.zeros((8, 8, 8), bool)
 occupied[6, 4, 4] = occupied[1, 4, 4] = True  # so the outermost cells beside them have clearance 1
-grid = EmptySpaceGrid(occupied, 0)
+grid = EmptySpaceGrid(occupied, np.zeros((9, 9, 9)), 0)  # zero at the corners: no bound to move by
 # points beyond the grid's outermost cells, moving outwards: the clipped cell's exit lies behind them
 t = grid.advance(mi.Vector3f([1.5, -1.2], [0.01, 0.01], [0.01, 0.01]), mi.Vector3f([1, -1], [0, 0], [0, 0]),
-                 mi.Float(0, 0), mi.Float(0.01, 0.02))
+                 mi.Float(0, 0), mi.Float(0.01, 0.02), 0.9, 4e-3)
 print(list(t))
 """
 
