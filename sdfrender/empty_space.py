@@ -20,7 +20,7 @@ block's eight corners, and the tracer trusts a value f to promise
 ``max_c(step_factor * f(c) - |p - c|)`` of it, and the ray moves by that
 bound while it is at least the tracer's minimum step. That is the tracer's own
 assumption, applied at points already evaluated: on trained DeepSDFs it
-saved 22-29% of a frame's evaluations (most rays now make their first
+saved 20-29% of a frame's evaluations (most rays now make their first
 evaluation nearer the surface), with hit masks within 6 pixels of 65k.
 """
 

@@ -29,7 +29,8 @@ compacted with ``dr.compress``):
    trained DeepSDFs measured; bench/render.py). Like the minimum step, this
    can cross a feature thinner along the ray than the step without seeing
    it. With an empty-space grid, rays skip the blocks that hold no surface
-   without evaluating the SDF;
+   without evaluating the SDF, and move through the others by the free
+   space their corner values promise while that is at least a minimum step;
 3. a hit is a sign change: the last two samples bracket the surface. A ray
    that leaves the sphere is a miss, and so is one still marching after
    ``max_steps`` (counted as unconverged). Grazing rays that pass close to
