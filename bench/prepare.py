@@ -116,14 +116,19 @@ def part_soup_distribution(config: SamplingConfig, max_faces: int = 10_000, targ
             if record["status"] != "ok":
                 print(f"{path}: {record['error']}")
             elif record["faces"] <= max_faces:
-                seconds.append((record["seconds"]["total"], f"{path.parent.name}/{path.stem}"))
-    times = np.array([t for t, _ in seconds])
-    worst = max(seconds)
+                seconds.append((record["seconds"]["total"], f"{path.parent.name}/{path.stem}", record["seconds"]))
+    times = np.array([entry[0] for entry in seconds])
+    worst = max(seconds, key=lambda entry: entry[0])
     print(f"{len(paths)} part soups, {len(times)} of up to {max_faces} faces; seconds per mesh (one core, {config.samples} samples):")
-    print(f"  median {np.median(times):.2f}, 90th percentile {np.quantile(times, 0.9):.2f}, worst {worst[0]:.2f} ({worst[1]})")
+    print(f"  median {np.median(times):.2f}, 90th percentile {np.quantile(times, 0.9):.2f}, worst {worst[0]:.2f} ({worst[1]}: {stages(worst[2])})")
     print(f"  within {target:g} s: {np.mean(times <= target):.1%} ({np.sum(times > target)} meshes over it); {times.sum():.0f} s in all")
-    for over, name in sorted((entry for entry in seconds if entry[0] > target), reverse=True):
-        print(f"  over {target:g} s: {name} {over:.2f}")
+    for over, name, parts in sorted((entry for entry in seconds if entry[0] > target), key=lambda entry: -entry[0]):
+        print(f"  over {target:g} s: {name} {over:.2f} ({stages(parts)})")
+
+
+def stages(seconds: dict) -> str:
+    """A job's seconds per stage, as 'load 0.02, sample 1.41, write 0.05' (write: the rest of its total)."""
+    return f"load {seconds['load']:.2f}, sample {seconds['sample']:.2f}, write {seconds['total'] - seconds['load'] - seconds['sample']:.2f}"
 
 
 if __name__ == "__main__":
