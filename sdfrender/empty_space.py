@@ -67,18 +67,18 @@ class EmptySpaceGrid:
         cell = mi.Vector3i(dr.clip(dr.floor((points + 1.0) / self.size), 0, self.blocks - 1))
         return cell, mi.UInt32((cell.x * self.blocks + cell.y) * self.blocks + cell.z)
 
-    def _corner_bound(self, points, cell, step_factor):
-        """max over the corners c of each point's block of step_factor * f(c) - |p - c|: free space around p."""
+    def _corner_bound(self, points, cell, low, step_factor, active=True):
+        """max over the corners c of each point's block (``cell``, lowest corner ``low``) of
+        step_factor * f(c) - |p - c|: free space around p. Corner values are read for ``active`` points only."""
         import mitsuba as mi
 
-        low = mi.Vector3f(cell) * self.size - 1.0
         bound = mi.Float(-dr.inf)
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
                     corner = cell + mi.Vector3i(dx, dy, dz)
                     index = mi.UInt32((corner.x * (self.blocks + 1) + corner.y) * (self.blocks + 1) + corner.z)
-                    value = dr.gather(mi.Float, self.corner_values, index)
+                    value = dr.gather(mi.Float, self.corner_values, index, active)
                     position = low + mi.Vector3f(dx, dy, dz) * self.size
                     bound = dr.maximum(bound, step_factor * value - dr.norm(points - position))
         return bound
@@ -99,7 +99,7 @@ class EmptySpaceGrid:
             # at least MIN_ADVANCE: a point that rounding (or the grid's clipping) puts outside its
             # cell has a negative exit distance, and a zero step would loop forever
             empty_step = dr.maximum(dr.maximum((k - 1.0) * self.size, exit_distance + MIN_ADVANCE), MIN_ADVANCE)
-            corner_step = self._corner_bound(points, cell, step_factor)
+            corner_step = self._corner_bound(points, cell, low, step_factor, active=k == 0)  # empty blocks read none
             return dr.select(k > 0, empty_step, dr.select(corner_step >= min_step, corner_step, 0.0))
 
         def step_before_far(t):

@@ -87,7 +87,7 @@ def test_the_corner_bound_never_exceeds_the_free_space(shape):
     at = mi.Vector3f(points.T)
     cell, index = grid._block(at)
     occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
-    bound = np.array(grid._corner_bound(at, cell, 0.9))
+    bound = np.array(grid._corner_bound(at, cell, mi.Vector3f(cell) * grid.size - 1.0, 0.9))
     distance = np.abs(evaluate_numpy(sdf, points))
     assert occupied.sum() > 1000 and (bound[occupied] > 0.01).any()
     assert (bound[occupied] <= distance[occupied] + 1e-6).all()
