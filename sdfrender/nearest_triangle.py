@@ -5,7 +5,10 @@ two to a leaf, each box the union of the two below it. All points traverse
 it together, level by level (a wavefront): a (point, box) pair is kept while
 the box is within the point's upper bound on its distance, and at the leaves
 the distance to every kept triangle is computed in float64 (the closest
-point by Ericson's regions) and the least one taken per point. Above the
+point by Ericson's regions) and the least one taken per point; a pair is
+first dropped when the distance to the triangle's plane alone exceeds the
+bound (60% of the leaf pairs next to CAD slivers, whose boxes are loose;
+1.03-1.25x on six shared meshes, the same distances). Above the
 last three levels, packets of 16 consecutive points descend instead of
 single points (1.1x).
 
@@ -32,6 +35,7 @@ POINT_LEVELS = 3  # ... down to 3 levels above the leaves, then point by point
 SOLVED_STRIDE = 16  # each level solves every 16th point of the next one first
 _FAR_CORNER = 1e6  # padding triangles: a point far from everything, never the nearest
 _BOUND_SLACK = 1e-9  # relative, so that rounding never prunes the nearest box
+_PLANE_ROUNDING = 1e-12  # relative slack of a plane distance, far above float64 rounding
 
 
 def nearest_triangle_distance(corners: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -97,6 +101,7 @@ class _TriangleTree:
         low, high = np.concatenate(lows[::-1]), np.concatenate(highs[::-1])  # heap order: node i has children 2i+1, 2i+2
         self.low = [Float64(np.ascontiguousarray(low[:, axis])) for axis in range(3)]
         self.high = [Float64(np.ascontiguousarray(high[:, axis])) for axis in range(3)]
+        self.planes = [Float64(np.ascontiguousarray(column)) for column in _planes(corners).T]
 
     def _descend(self, low, high, bound, item, node, levels):
         """(item, node) pairs one level down per level, kept while the node's box is within the item's bound."""
@@ -133,6 +138,19 @@ class _TriangleTree:
         corner = [dr.gather(Float64, self.corners[k], triangle) for k in range(9)]
         return _point_triangle_squared_distance(at, corner[0:3], corner[3:6], corner[6:9])
 
+    def _near_planes(self, at, bound, point, triangle):
+        """The (point, triangle) pairs whose plane distance, less its margin (see :func:`_planes`), is within the bound."""
+        import drjit as dr
+        from drjit.llvm import Float64, UInt32
+
+        plane = [dr.gather(Float64, self.planes[k], triangle) for k in range(5)]
+        along_normal = plane[0] * dr.gather(Float64, at[0], point) + plane[1] * dr.gather(Float64, at[1], point)
+        along_normal += plane[2] * dr.gather(Float64, at[2], point)
+        gap = dr.abs(along_normal - plane[3]) - plane[4] - _PLANE_ROUNDING * (dr.abs(along_normal) + dr.abs(plane[3]))
+        gap = dr.maximum(gap, 0.0)
+        kept = dr.compress(gap * gap <= dr.gather(Float64, bound, point))
+        return dr.gather(UInt32, point, kept), dr.gather(UInt32, triangle, kept)
+
     def search(self, at, bound):
         """Squared distance to, and index of, the nearest triangle of each point, given upper bounds on its square.
 
@@ -158,6 +176,7 @@ class _TriangleTree:
         pair_point = dr.gather(UInt32, point, pair // TRIANGLES_PER_LEAF)
         leaf = dr.gather(UInt32, node, pair // TRIANGLES_PER_LEAF) - ((1 << self.depth) - 1)
         triangle = leaf * TRIANGLES_PER_LEAF + pair % TRIANGLES_PER_LEAF
+        pair_point, triangle = self._near_planes(at, bound, pair_point, triangle)
         squared = self.squared_distance([dr.gather(Float64, at[axis], pair_point) for axis in range(3)], triangle)
         least = dr.full(Float64, np.inf, count)
         dr.scatter_reduce(dr.ReduceOp.Min, least, squared, pair_point)
@@ -176,6 +195,21 @@ def _packets(at, bound):
     runs = [np.pad(at[axis].numpy(), (0, padding), mode="edge").reshape(-1, POINTS_PER_PACKET) for axis in range(3)]
     largest = np.pad(bound.numpy(), (0, padding), mode="edge").reshape(-1, POINTS_PER_PACKET).max(axis=1)
     return [Float64(run.min(axis=1)) for run in runs], [Float64(run.max(axis=1)) for run in runs], Float64(largest)
+
+
+def _planes(corners: np.ndarray) -> np.ndarray:
+    """Per triangle (F, 3, 3): unit normal n, offset n . a and margin max |n . (b - a)|, |n . (c - a)|, as (F, 5).
+
+    |n . p - offset| - margin is at most the distance from p to the triangle,
+    even where rounding tilts n off a sliver's true normal: the triangle lies
+    within the margin of the plane. A degenerate triangle has n = 0, so every
+    point is within its bound."""
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    offset = np.einsum("ij,ij->i", normal, corners[:, 0])
+    spread = np.abs(np.einsum("fij,fj->fi", corners[:, 1:] - corners[:, :1], normal)).max(axis=1)
+    return np.column_stack([normal, offset, spread])
 
 
 def _point_triangle_squared_distance(p, a, b, c):

@@ -66,6 +66,34 @@ def test_distances_equal_libigl_next_to_long_slivers_in_any_order(shared_data):
     np.testing.assert_allclose(nearest_triangle_distance(mesh.vertices[mesh.faces], points), expected, atol=1e-12, rtol=0)
 
 
+def test_points_on_long_slivers_keep_their_own_triangle(shared_data):
+    """Points on the triangles themselves: the plane test (rounding, a sliver's tilted normal) never prunes their own
+    triangle, so the distances are libigl's (both ~0; up to 1e-7 on slivers 5e4 times longer than wide)."""
+    import igl
+
+    mesh = normalized(shared_data / "shapes/table/psb_872.obj")
+    corners = mesh.vertices[mesh.faces]
+    weights = np.random.default_rng(4).dirichlet(np.ones(3), len(corners))
+    points = np.concatenate([np.einsum("fi,fij->fj", weights, corners), corners[:, 0], 0.5 * (corners[:, 1] + corners[:, 2])])
+    expected = np.sqrt(igl.point_mesh_squared_distance(points, mesh.vertices, mesh.faces)[0])
+    np.testing.assert_allclose(nearest_triangle_distance(corners, points), expected, atol=1e-12, rtol=0)
+
+
+def test_points_on_needles_keep_their_own_triangle():
+    """Needles 1e6-1e9 times longer than wide, in any direction: rounding tilts their normals, which the plane
+    test's margin covers."""
+    import igl
+
+    rng = np.random.default_rng(5)
+    start, direction, across = rng.uniform(-1, 1, (3, 300, 3))
+    width = 10.0 ** rng.uniform(-9, -6, (300, 1))
+    corners = np.stack([start, start + direction, start + direction + width * across], axis=1)
+    points = np.einsum("fi,fij->fj", rng.dirichlet(np.ones(3), 300), corners)
+    vertices, faces = corners.reshape(-1, 3), np.arange(900).reshape(-1, 3)
+    expected = np.sqrt(igl.point_mesh_squared_distance(points, vertices, faces)[0])
+    np.testing.assert_allclose(nearest_triangle_distance(corners, points), expected, atol=1e-12, rtol=0)
+
+
 def test_distances_to_degenerate_triangles():
     """Repeated corners (a zero-length edge) and collinear corners: the distance to the segment they span."""
     import igl
