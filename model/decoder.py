@@ -73,7 +73,7 @@ def _fuses_bias_and_relu(x: torch.Tensor, weight: torch.Tensor, relu_dropout: Re
     """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no autograd graph, no
     dropout) in bf16, where it made SDF calls 1.17-1.27x faster with the same values, or in fp32
     where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD EPYC (values within
-    2e-7), slower on an Intel CPU with AMX (README, Benchmarks)."""
+    2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
     return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == weight.dtype
             and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and x.requires_grad)
             and (x.dtype == torch.bfloat16 or _fused_is_faster(x.dtype, tuple(weight.shape))))

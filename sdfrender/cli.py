@@ -293,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
         "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
         "EXP/eval/renders/ and reused by later runs), written to EXP/eval/metrics.json, metrics.csv and report.html. "
-        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: README, 'Metrics'.",
+        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: README, 'Metric conventions'.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", help="(default: test)")
@@ -353,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="turntable renders of a neural SDF (Dr.Jit sphere tracing) beside its GT mesh (Mitsuba 3)",
         description="Per frame: depth and normal EXRs, PNG previews and error maps of the neural SDF and the "
         "ground-truth mesh seen through the same pixel-centre rays; a turntable GIF; render.json with timings "
-        "and image metrics. See README, 'Rendering'.",
+        "and image metrics. See README, 'sdfrender render'.",
     )
     renderer.add_argument("--shape", help="shape id <class>/<id>: a training or reconstructed shape of the experiment")
     renderer.add_argument("--experiment", type=Path, help="experiment folder (default: the shipped default model)")
@@ -364,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     renderer.add_argument("--evaluator", **evaluator_choice, default=DEFAULT_EVALUATOR,
                           help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
                           "fp32, or torch marching in bf16 with fp32 near the surface; auto: torch-bf16 where the CPU "
-                          "has AVX-512 BF16 or AMX, else torch (default: auto)")
+                          "has AMX, else torch (default: auto)")
     renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
     renderer.add_argument("--out", type=Path, help="output folder (default: EXP/renders/<shape>/<rig>, or renders/<mesh>/<rig>)")
     renderer.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -1,4 +1,4 @@
-"""Units and directions of every metric ``evaluate`` reports, for tables and plots (conventions: README, 'Metrics')."""
+"""Units and directions of every metric ``evaluate`` reports, for tables and plots (conventions: README, 'Metric conventions')."""
 
 from __future__ import annotations
 

@@ -37,7 +37,7 @@ class RenderError(ValueError):
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where bf16 is native, else torch: the fastest in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
-# (CPU-size) faster with 4 than one at a time, the same images (README, Benchmarks)
+# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md)
 FRAMES_PER_TRACE = 4
 
 

@@ -15,7 +15,10 @@ hits and computes normals with ``precise=True``.
   the surface (``march_error``), which widens the tracer's precise band if need be.
 
 ``auto`` (:func:`resolve_evaluator`) stands for torch-bf16 where the CPU
-computes bf16 natively and for torch elsewhere.
+has AMX and for torch elsewhere: with AVX-512 BF16 alone a bf16 matmul is
+only about 2x fp32, and bf16 marching, which evaluates the values near the
+surface again in fp32, gained 1.04-1.07x on the paper-size model and lost
+4-26% on the shipped one (bench/HISTORY.md, Rendering).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import numpy as np
 import torch
 
 EVALUATORS = ("coopvec", "torch", "torch-bf16")
-AUTO = "auto"  # torch-bf16 where the CPU computes bf16 natively, else torch (the faster here: README, Benchmarks)
+AUTO = "auto"  # torch-bf16 where the CPU has AMX, else torch (the faster on each: README, Benchmarks)
 
 
 class AnalyticSphere:
@@ -128,11 +131,14 @@ def largest_march_error(precise_field, march_field, count: int = 65536, near: fl
 
 def resolve_evaluator(name: str) -> str:
     """``name``, with ``auto`` replaced by the evaluator it stands for on this machine."""
-    from model.field import default_precision
-
     if name != AUTO:
         return name
-    return "torch-bf16" if default_precision() == "bf16" else "torch"
+    return "torch-bf16" if has_amx() else "torch"
+
+
+def has_amx() -> bool:
+    """Whether the CPU has AMX tiles, where bf16 matmuls run several times faster than fp32."""
+    return torch.cpu._is_amx_tile_supported()
 
 
 def make_evaluator(name: str, field):

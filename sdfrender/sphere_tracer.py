@@ -20,7 +20,7 @@ compacted with ``dr.compress``):
    and where f falls by more than 2 / (0.9 w) - 1 (0.39) per unit along the
    ray an over-relaxed step lands so close to the surface that the two
    spheres leave a gap and the ray has to step back (a plain first step made 7-13% fewer evaluations per frame on the
-   trained DeepSDFs measured; README, Benchmarks). A ray whose SDF falls along it
+   trained DeepSDFs measured; bench/HISTORY.md). A ray whose SDF falls along it
    also takes the secant step to where the line through its last two
    samples crosses zero, plus half a minimum step, capped at
    ``max_secant_step``: near the surface, where sphere steps shrink to the

@@ -347,12 +347,12 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "resolution must be an integer" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("precision", "expected"), [("bf16", "torch-bf16"), ("fp32", "torch")])
-def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_computes_it_natively(monkeypatch, precision, expected):
-    import model.field
+@pytest.mark.parametrize(("amx", "expected"), [(True, "torch-bf16"), (False, "torch")])
+def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, amx, expected):
+    import sdfrender.sdf_evaluators
 
     from sdfrender.sdf_evaluators import resolve_evaluator
 
-    monkeypatch.setattr(model.field, "default_precision", lambda: precision)
+    monkeypatch.setattr(sdfrender.sdf_evaluators, "has_amx", lambda: amx)
     assert resolve_evaluator("auto") == expected
     assert resolve_evaluator("coopvec") == "coopvec"
