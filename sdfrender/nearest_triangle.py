@@ -7,8 +7,8 @@ the box is within the point's upper bound on its distance, and at the leaves
 the distance to every kept triangle is computed in float64 (the closest
 point by Ericson's regions) and the least one taken per point; a pair is
 first dropped when the distance to the triangle's plane alone exceeds the
-bound (60% of the leaf pairs next to CAD slivers, whose boxes are loose;
-1.03-1.25x on six shared meshes, the same distances). Above the
+bound (61% of the leaf pairs next to CAD slivers, whose boxes are loose;
+1.08x median over 71 shared part soups, the same distances). Above the
 last three levels, packets of 16 consecutive points descend instead of
 single points (1.1x).
 

@@ -35,7 +35,7 @@ class RenderError(ValueError):
     """Nothing or something impossible to render, with a one-line message."""
 
 
-DEFAULT_EVALUATOR = "auto"  # torch-bf16 where bf16 is native, else torch: the fastest in bench/render.py
+DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
 # (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md)
 FRAMES_PER_TRACE = 4

@@ -10,7 +10,7 @@ hits and computes normals with ``precise=True``.
   (:mod:`sdfrender.coopvec_network`), no torch at render time.
 - ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
-- ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX on this CPU),
+- ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX where the CPU has it),
   with fp32 refinement and normals; it measures its largest bf16 error near
   the surface (``march_error``), which widens the tracer's precise band if need be.
 
