@@ -75,6 +75,20 @@ def smoke_render(resolution: int = 32) -> tuple[float, float]:
     return centre, time.perf_counter() - start
 
 
+def bf16_check() -> Check:
+    """The CPU's bf16 units as torch sees them, and the defaults they set (informational)."""
+    import torch
+
+    from model.field import default_precision
+
+    from .sdf_evaluators import resolve_evaluator
+
+    units = [name for name, present in (("AVX-512 BF16", torch.cpu._is_avx512_bf16_supported()),
+                                        ("AMX", torch.cpu._is_amx_tile_supported())) if present]
+    return Check("bf16", True, f"{' and '.join(units) or 'none native'}; reconstruct --precision auto is "
+                 f"{default_precision()}, render --evaluator auto is {resolve_evaluator('auto')}")
+
+
 def run_checks() -> list[Check]:
     """Versions, threads and a smoke render; the render only when LLVM is safe."""
     import drjit as dr
@@ -87,6 +101,7 @@ def run_checks() -> list[Check]:
         Check("drjit", True, f"{dr.__version__}, {dr.thread_count()} threads"),
         Check("mitsuba", True, f"{mi.__version__}, variants: {', '.join(mi.variants())}"),
         Check("cpu cores", True, str(os.cpu_count())),
+        bf16_check(),
     ]
     problem = llvm_backend_problem()
     if problem:

@@ -347,6 +347,17 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "resolution must be an integer" in capsys.readouterr().err
 
 
+def test_doctor_says_which_evaluator_auto_stands_for(monkeypatch):
+    import sdfrender.sdf_evaluators
+
+    from sdfrender.doctor import bf16_check
+
+    for amx, evaluator in ((True, "torch-bf16"), (False, "torch")):
+        monkeypatch.setattr(sdfrender.sdf_evaluators, "has_amx", lambda amx=amx: amx)
+        check = bf16_check()
+        assert check.ok and check.detail.endswith(f"render --evaluator auto is {evaluator}")
+
+
 @pytest.mark.parametrize(("amx", "expected"), [(True, "torch-bf16"), (False, "torch")])
 def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, amx, expected):
     import sdfrender.sdf_evaluators
