@@ -66,6 +66,8 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     summary = {name: _summary([entry[name] for entry in scored]) for name in names}
     report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
               "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
+    if images:
+        report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
     out = Path(experiment) / "eval"
     write_json(out / "metrics.json", report)
     with atomic_open(out / "metrics.csv", "w") as handle:

@@ -93,7 +93,17 @@ def _header(experiment: Path, metrics: dict) -> str:
     return (f"<h1>sdfrender evaluation: {escape(experiment.name)}</h1>"
             f"<p class=\"note\">split <b>{escape(metrics['split'])}</b>: {metrics['shapes_ok']} shapes evaluated, "
             f"{metrics['shapes_failed']} failed. Experiment folder <code>{escape(str(experiment))}</code>; written {stamp}. "
-            "Numbers are in <code>metrics.json</code> and <code>metrics.csv</code> beside this page.</p>")
+            "Numbers are in <code>metrics.json</code> and <code>metrics.csv</code> beside this page."
+            + _image_provenance(metrics) + "</p>")
+
+
+def _image_provenance(metrics: dict) -> str:
+    """Which rig and evaluator the image metrics come from, as a sentence (empty without images)."""
+    if "images" not in metrics:
+        return ""
+    images = metrics["images"]
+    return (f" Image metrics over the <b>{escape(images['rig'])}</b> rig's views, the neural SDF sphere-traced with "
+            f"the <b>{escape(images['evaluator'])}</b> evaluator.")
 
 
 def _summary_table(metrics: dict) -> str:

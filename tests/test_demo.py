@@ -10,6 +10,7 @@ import pytest
 from sdfrender.cli import main
 from sdfrender.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.mesh_metrics import METRIC_NAMES
+from sdfrender.sdf_evaluators import resolve_evaluator
 from sdfrender.shipped_default import SHIPPED_EXPERIMENT
 from tests.browser import ARTIFACTS, load_in_browser
 
@@ -31,6 +32,7 @@ def test_demo_writes_every_metric_and_every_render(demo):
     report = json.loads((demo / "experiment" / "eval" / "metrics.json").read_text())
     assert report["shapes_failed"] == 0 and report["shapes_ok"] == 7
     assert set(report["summary"]) == set(METRIC_NAMES) | set(IMAGE_METRIC_NAMES)
+    assert report["images"] == {"rig": "evaluation", "evaluator": resolve_evaluator("auto")}
     for shape_id, entry in report["shapes"].items():
         renders = demo / "experiment" / "eval" / "renders" / shape_id
         assert (renders / "turntable.gif").is_file()

@@ -71,7 +71,7 @@ def test_reconstruct_and_evaluate_a_split(trained, capsys):
     report = json.loads((experiment / "eval" / "metrics.json").read_text())
     assert report["shapes_ok"] == 4 and set(report["summary"]) == set(METRIC_NAMES)
     assert all(set(values) == {"mean", "median"} for values in report["summary"].values())
-    assert "x1000" in report["conventions"]["chamfer_deepsdf"]
+    assert "x1000" in report["conventions"]["chamfer_deepsdf"] and "images" not in report
     rows = list(csv.DictReader((experiment / "eval" / "metrics.csv").open()))
     assert len(rows) == 4 and float(rows[0]["chamfer_deepsdf"]) >= 0
 

@@ -23,7 +23,8 @@ def fake_evaluation(experiment, with_renders=True):
               "cls/b": {"status": "ok", **{name: 0.25 for name in names}},
               "cls/c": {"status": "failed", "error": "cls/c: no surface found"}}
     metrics = {"split": "test", "conventions": {"chamfer_deepsdf": "x1000"}, "shapes_ok": 2, "shapes_failed": 1,
-               "summary": {name: {"mean": 0.375, "median": 0.375} for name in names}, "shapes": shapes}
+               "summary": {name: {"mean": 0.375, "median": 0.375} for name in names}, "shapes": shapes,
+               "images": {"rig": "evaluation", "evaluator": "torch-bf16"}}
     (experiment / "logs").mkdir(parents=True)
     (experiment / "logs" / "train.jsonl").write_text("".join(json.dumps({"epoch": e, "loss": 1.0 / e}) + "\n" for e in range(1, 50)))
     (experiment / "spec.json").write_text('{"network": {"latent_size": 64}}')
@@ -39,7 +40,8 @@ def test_the_report_tables_plots_failures_and_provenance(tmp_path):
     page = write_report(tmp_path, metrics).read_text()
     assert page.count("<svg") == 1 + 6  # training loss + six metric distributions
     for text in ("chamfer_deepsdf", "x1000, sum of mean squared distances both ways", "cls/c: no surface found",
-                 "latent_size", "torch", "mitsuba", "renders/cls/a/turntable.gif", "no renders"):
+                 "latent_size", "torch", "mitsuba", "renders/cls/a/turntable.gif", "no renders",
+                 "<b>evaluation</b> rig's views", "<b>torch-bf16</b> evaluator"):
         assert text in page, text
     assert len(re.findall(r"<img ", page)) == len(THUMBNAILS)  # only cls/a has renders
     assert "http://" not in page.replace('xmlns="http://www.w3.org/2000/svg"', "") and "https://" not in page
