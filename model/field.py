@@ -22,9 +22,15 @@ BF16_BATCH_MULTIPLE = 256  # bf16 batches are padded to a multiple of this many 
 # sphere tracer's ray counts change every step; fp32 pays no such cost, so it is not padded
 
 
+def bf16_units() -> list[str]:
+    """The CPU's units that compute bf16 natively, as torch sees them: "AVX-512 BF16", "AMX"."""
+    return [name for name, present in (("AVX-512 BF16", torch.cpu._is_avx512_bf16_supported()),
+                                        ("AMX", torch.cpu._is_amx_tile_supported())) if present]
+
+
 def default_precision() -> str:
     """bf16 where the CPU computes it natively (AVX-512 BF16 or AMX), else fp32."""
-    return "bf16" if torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported() else "fp32"
+    return "bf16" if bf16_units() else "fp32"
 
 
 class ShapeField:

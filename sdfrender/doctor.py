@@ -77,15 +77,11 @@ def smoke_render(resolution: int = 32) -> tuple[float, float]:
 
 def bf16_check() -> Check:
     """The CPU's bf16 units as torch sees them, and the defaults they set (informational)."""
-    import torch
-
-    from model.field import default_precision
+    from model.field import bf16_units, default_precision
 
     from .sdf_evaluators import resolve_evaluator
 
-    units = [name for name, present in (("AVX-512 BF16", torch.cpu._is_avx512_bf16_supported()),
-                                        ("AMX", torch.cpu._is_amx_tile_supported())) if present]
-    return Check("bf16", True, f"{' and '.join(units) or 'none native'}; reconstruct --precision auto is "
+    return Check("bf16", True, f"{' and '.join(bf16_units()) or 'none native'}; reconstruct --precision auto is "
                  f"{default_precision()}, render --evaluator auto is {resolve_evaluator('auto')}")
 
 

@@ -138,7 +138,9 @@ def resolve_evaluator(name: str) -> str:
 
 def has_amx() -> bool:
     """Whether the CPU has AMX tiles, where bf16 matmuls run several times faster than fp32."""
-    return torch.cpu._is_amx_tile_supported()
+    from model.field import bf16_units
+
+    return "AMX" in bf16_units()
 
 
 def make_evaluator(name: str, field):
