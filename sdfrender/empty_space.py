@@ -26,6 +26,8 @@ evaluation nearer the surface), with hit masks within 6 pixels of 65k.
 
 from __future__ import annotations
 
+import itertools
+
 import drjit as dr
 import numpy as np
 
@@ -67,21 +69,47 @@ class EmptySpaceGrid:
         cell = mi.Vector3i(dr.clip(dr.floor((points + 1.0) / self.size), 0, self.blocks - 1))
         return cell, mi.UInt32((cell.x * self.blocks + cell.y) * self.blocks + cell.z)
 
+    def _corner_values(self, cell, active=True):
+        """The SDF at the eight corners of each block ``cell``, keyed by the corner's offset (dx, dy, dz);
+        read for ``active`` points only."""
+        import mitsuba as mi
+
+        values = {}
+        for offset in itertools.product((0, 1), repeat=3):
+            corner = cell + mi.Vector3i(*offset)
+            index = mi.UInt32((corner.x * (self.blocks + 1) + corner.y) * (self.blocks + 1) + corner.z)
+            values[offset] = dr.gather(mi.Float, self.corner_values, index, active)
+        return values
+
     def _corner_bound(self, points, cell, low, step_factor, active=True):
         """max over the corners c of each point's block (``cell``, lowest corner ``low``) of
         step_factor * f(c) - |p - c|: free space around p. Corner values are read for ``active`` points only."""
         import mitsuba as mi
 
         bound = mi.Float(-dr.inf)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    corner = cell + mi.Vector3i(dx, dy, dz)
-                    index = mi.UInt32((corner.x * (self.blocks + 1) + corner.y) * (self.blocks + 1) + corner.z)
-                    value = dr.gather(mi.Float, self.corner_values, index, active)
-                    position = low + mi.Vector3f(dx, dy, dz) * self.size
-                    bound = dr.maximum(bound, step_factor * value - dr.norm(points - position))
+        for offset, value in self._corner_values(cell, active).items():
+            position = low + mi.Vector3f(*offset) * self.size
+            bound = dr.maximum(bound, step_factor * value - dr.norm(points - position))
         return bound
+
+    def falloff(self, points, directions):
+        """How fast the trilinear interpolation of each point's block corners falls along its direction:
+        -(gradient . direction), the slope the tracer's secant step takes where a ray has one sample."""
+        import mitsuba as mi
+
+        cell, _ = self._block(points)
+        u = dr.clip((points + 1.0) / self.size - mi.Vector3f(cell), 0.0, 1.0)  # position inside the block
+        f = self._corner_values(cell)
+
+        def lerp(a, b, weight):
+            return a + (b - a) * weight
+
+        # each partial derivative: the difference across its axis, bilinearly weighted over the other two
+        gradient = mi.Vector3f(
+            lerp(lerp(f[1, 0, 0] - f[0, 0, 0], f[1, 0, 1] - f[0, 0, 1], u.z), lerp(f[1, 1, 0] - f[0, 1, 0], f[1, 1, 1] - f[0, 1, 1], u.z), u.y),
+            lerp(lerp(f[0, 1, 0] - f[0, 0, 0], f[0, 1, 1] - f[0, 0, 1], u.z), lerp(f[1, 1, 0] - f[1, 0, 0], f[1, 1, 1] - f[1, 0, 1], u.z), u.x),
+            lerp(lerp(f[0, 0, 1] - f[0, 0, 0], f[0, 1, 1] - f[0, 1, 0], u.y), lerp(f[1, 0, 1] - f[1, 0, 0], f[1, 1, 1] - f[1, 1, 0], u.y), u.x))
+        return -dr.dot(gradient, directions) / self.size
 
     def advance(self, origins, directions, t, far, step_factor: float, min_step: float):
         """Move each ray's t forward through empty blocks, and through the others by their corners' bound

@@ -26,7 +26,11 @@ compacted with ``dr.compress``):
    ``max_secant_step``: near the surface, where sphere steps shrink to the
    minimum step, rays approaching at a slant reach it in one or two steps
    instead of creeping (about a third fewer evaluations per frame on the
-   trained DeepSDFs measured; bench/render.py). Like the minimum step, this
+   trained DeepSDFs measured; bench/render.py). A ray's first sample after
+   the empty-space walk has none before it; there the slope is the grid's:
+   the trilinear interpolation of its block's corner values, differentiated
+   along the ray (8-11% fewer evaluations per frame on the trained DeepSDFs
+   measured, the same hit masks; bench/HISTORY.md). Like the minimum step, this
    can cross a feature thinner along the ray than the step without seeing
    it. With an empty-space grid, rays skip the blocks that hold no surface
    without evaluating the SDF, and move through the others by the free
@@ -36,9 +40,14 @@ compacted with ``dr.compress``):
    ``max_steps`` (counted as unconverged). Grazing rays that pass close to
    the surface without crossing it stay misses, so silhouettes are exact up
    to features thinner along the ray than the step that crossed them;
-4. refine hits with precise evaluations of the Illinois variant of false
-   position inside the bracket, until |f| < ``refine_tolerance`` (at most
-   ``refine_steps``);
+4. refine hits with precise evaluations of the Anderson-Bjorck variant of
+   false position inside the bracket, until |f| < ``refine_tolerance`` (at
+   most ``refine_steps``). It scales the value of an end that stays twice
+   running by 1 - f_new / f_replaced; the Illinois variant used before
+   halved the staying end's value at every step and left more rays short of
+   the tolerance after ``refine_steps`` (9% more evaluations per frame,
+   normals off a converged trace by 0.5 degrees at the 99th percentile
+   instead of 0.04; bench/HISTORY.md);
 5. one reverse-mode AD pass at the refined hits gives the normals (the
    normalized gradient) and a last Newton correction of the depth from the
    same evaluation.
@@ -179,9 +188,13 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         sphere_step = settings.step_factor * dr.minimum(base_f, settings.max_step)
         plain_step = dr.maximum(sphere_step, settings.min_step)
         relaxed_step = dr.maximum(dr.select(adjacent, relax, 1.0) * sphere_step, settings.min_step)
-        slope = (f_before - f) / (t - t_before)  # how fast the SDF falls along the ray
+        # how fast the SDF falls along the ray: from its last two samples, or after the empty-space walk
+        # (one sample) from the grid's corners
+        slope = (f_before - f) / (t - t_before)
+        if empty_space is not None:
+            slope = dr.select(adjacent, slope, empty_space.falloff(points, d))
         secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
-        secant = ~failed & adjacent & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
+        secant = ~failed & dr.isfinite(slope) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
         step = dr.select(secant, secant_step, relaxed_step)
         risky = ~secant & (relaxed_step > plain_step)
         keep = dr.compress(~crossed & (t < far))
@@ -200,22 +213,12 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
     t1, f1, t0, f0 = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before))
     f0 = dr.select(dr.isfinite(f0), f0, -f1)  # a ray that starts inside: no sample before it
-    active = dr.arange(mi.UInt32, dr.width(ray))
-    for _ in range(settings.refine_steps):  # only rays not yet converged are evaluated again
-        if dr.width(active) == 0:
-            break
-        a0, b0, a1, b1 = (dr.gather(Float, value, active) for value in (t0, f0, t1, f1))
-        t_new = dr.clip(a1 - b1 * (a1 - a0) / (b1 - b0), dr.minimum(a0, a1), dr.maximum(a0, a1))
-        f_new = evaluator(dr.gather(mi.Vector3f, o, active) + dr.gather(mi.Vector3f, d, active) * t_new, True)
-        evaluations += dr.width(active)
-        inside = f_new < 0
-        # Illinois: halve the value of the end that stays, so both ends move
-        dr.scatter(f0, dr.select(inside, b0 * 0.5, f_new), active)
-        dr.scatter(t0, dr.select(inside, a0, t_new), active)
-        dr.scatter(f1, dr.select(inside, f_new, b1 * 0.5), active)
-        dr.scatter(t1, dr.select(inside, t_new, a1), active)
-        active = dr.gather(mi.UInt32, active, dr.compress(dr.abs(f_new) > settings.refine_tolerance))
-        dr.eval(t0, f0, t1, f1, active)
+
+    def sdf_at(active, t):
+        return evaluator(dr.gather(mi.Vector3f, o, active) + dr.gather(mi.Vector3f, d, active) * t, True)
+
+    t0, f0, t1, f1, refinements = refine_brackets(sdf_at, t0, f0, t1, f1, settings)
+    evaluations += refinements
     t_estimate = dr.clip(t1 - f1 * (t1 - t0) / (f1 - f0), dr.minimum(t0, t1), dr.maximum(t0, t1))
     t_estimate = dr.select(dr.isfinite(t_estimate), t_estimate, t1)
     bracket = dr.abs(t1 - t0)
@@ -234,3 +237,41 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
     return TraceResult(image, evaluations, int(dr.width(ray)), int(unconverged))
+
+
+def refine_brackets(sdf_at, t0, f0, t1, f1, settings: TraceSettings):
+    """Narrow brackets [t0 (f0 >= 0), t1 (f1 < 0)] of the surface along rays by false position until
+    |f| < ``settings.refine_tolerance`` (at most ``settings.refine_steps`` evaluations per ray);
+    ``sdf_at(active, t)`` evaluates the rays ``active`` (indices) at t. The brackets and the evaluations."""
+    import mitsuba as mi
+
+    evaluations = 0
+    active = dr.arange(mi.UInt32, dr.width(t0))
+    last_inside = dr.full(mi.Bool, True, dr.width(t0))  # which end the newest point is: the crossing sample
+    for _ in range(settings.refine_steps):  # only rays not yet converged are evaluated again
+        if dr.width(active) == 0:
+            break
+        a0, b0, a1, b1 = (dr.gather(mi.Float, value, active) for value in (t0, f0, t1, f1))
+        was_inside = dr.gather(mi.Bool, last_inside, active)
+        t_new = dr.clip(a1 - b1 * (a1 - a0) / (b1 - b0), dr.minimum(a0, a1), dr.maximum(a0, a1))
+        f_new = sdf_at(active, t_new)
+        evaluations += dr.width(active)
+        inside = f_new < 0
+        # Anderson-Bjorck: where the new point replaces the same end as the one before it, the end that
+        # stays has its value scaled by m = 1 - f_new / f_replaced (0.5 where m <= 0), so both ends move
+        scale_outside = _anderson_bjorck(f_new, b1)
+        scale_inside = _anderson_bjorck(f_new, b0)
+        dr.scatter(f0, dr.select(inside, dr.select(was_inside, b0 * scale_outside, b0), f_new), active)
+        dr.scatter(t0, dr.select(inside, a0, t_new), active)
+        dr.scatter(f1, dr.select(inside, f_new, dr.select(was_inside, b1, b1 * scale_inside)), active)
+        dr.scatter(t1, dr.select(inside, t_new, a1), active)
+        dr.scatter(last_inside, inside, active)
+        active = dr.gather(mi.UInt32, active, dr.compress(dr.abs(f_new) > settings.refine_tolerance))
+        dr.eval(t0, f0, t1, f1, last_inside, active)
+    return t0, f0, t1, f1, evaluations
+
+
+def _anderson_bjorck(f_new, f_replaced):
+    """Anderson and Bjorck's (1973) scale for the value of the bracket's end that stays twice running."""
+    scale = 1.0 - f_new / f_replaced
+    return dr.select(scale > 0, scale, 0.5)

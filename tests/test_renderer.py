@@ -136,6 +136,77 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
     assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
+def test_the_grid_falloff_is_exact_for_a_linear_field():
+    """The trilinear interpolation of corner values reproduces a linear field, so its slope along any
+    direction is the field's own, at any point of any block (a mix-up of axes or corners would break it)."""
+    from sdfrender.empty_space import EmptySpaceGrid
+
+    blocks, gradient, offset = 16, np.array([0.3, -0.7, 0.5]), 0.05
+    axis = np.linspace(-1.0, 1.0, blocks + 1)
+    corners = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1) @ gradient + offset
+    grid = EmptySpaceGrid(np.ones((blocks,) * 3, bool), corners, 0)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1.0, 1.0, (10_000, 3)).astype(np.float32)
+    directions = rng.normal(size=(10_000, 3))
+    directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
+    falloff = np.array(grid.falloff(mi.Vector3f(points.T), mi.Vector3f(directions.T)))
+    assert np.abs(falloff + directions @ gradient).max() < 1e-4
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_grid_slopes_at_a_rays_first_sample_change_nothing_but_the_cost(shape, monkeypatch):
+    """With the grid's slope hidden (zero: no secant step from a ray's first sample), the same image
+    from more evaluations."""
+    import drjit as dr
+
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    with_slopes = trace_view(sdf, rig, 2, grid)
+    monkeypatch.setattr(EmptySpaceGrid, "falloff", lambda self, points, directions: dr.zeros(mi.Float, dr.width(points)))
+    without = trace_view(sdf, rig, 2, grid)
+    assert (with_slopes.image.hit == without.image.hit).all()
+    hit = with_slopes.image.hit
+    assert np.abs(with_slopes.image.depth - without.image.depth)[hit].max() < 1e-4
+    assert with_slopes.evaluations < 0.9 * without.evaluations
+
+
+def test_refinement_brackets_curved_roots_within_its_steps():
+    """Anderson-Bjorck false position narrows brackets of curved SDF profiles along rays to |f| below the
+    tolerance within refine_steps; halving the staying end's value at every step (the Illinois variant
+    the tracer used before) leaves about half of them short of it."""
+    import drjit as dr
+
+    from sdfrender.sphere_tracer import TraceSettings, refine_brackets
+
+    rng = np.random.default_rng(0)
+    count = 20_000
+    root, slope, curvature = rng.uniform(0.002, 0.03, count), rng.uniform(0.3, 1.0, count), rng.uniform(-10, 10, count)
+    outside = -slope * (0.0 - root) + curvature * root**2 > 0
+    root, slope, curvature = root[outside], slope[outside], curvature[outside]
+    inner = root + rng.uniform(5e-4, 4e-3, len(root))
+    values = {name: mi.Float(array.astype(np.float32)) for name, array in (("root", root), ("slope", slope), ("curvature", curvature))}
+
+    def profile(t, active=None):
+        root, slope, curvature = (values[name] if active is None else dr.gather(mi.Float, values[name], active)
+                                  for name in ("root", "slope", "curvature"))
+        return -slope * (t - root) + curvature * (t - root) * (t - root)
+
+    t0, t1 = dr.zeros(mi.Float, len(root)), mi.Float(inner.astype(np.float32))
+    f0, f1 = profile(t0), profile(t1)
+    assert (np.array(f1) < 0).all()
+    settings = TraceSettings()
+    t0, f0, t1, f1, evaluations = refine_brackets(lambda active, t: profile(t, active), t0, f0, t1, f1, settings)
+    # the last point a ray evaluated is one of its ends (whose stored value may have been scaled since)
+    converged = np.minimum(np.abs(np.array(profile(t0))), np.abs(np.array(profile(t1)))) < settings.refine_tolerance
+    assert converged.mean() > 0.99
+    assert (np.array(t0) <= root + 1e-6).all() and (root <= np.array(t1) + 1e-6).all()  # the root stays inside
+    assert evaluations < 2.5 * len(root)
+
+
 def test_the_precise_band_widens_with_the_evaluators_measured_march_error():
     """Imprecise marching values are evaluated again below max(precise_band, band_over_error * march_error)."""
     import drjit as dr
