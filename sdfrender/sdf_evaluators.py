@@ -17,7 +17,7 @@ hits and computes normals with ``precise=True``.
 ``auto`` (:func:`resolve_evaluator`) stands for torch-bf16 where the CPU
 has AMX and for torch elsewhere: with AVX-512 BF16 alone a bf16 matmul is
 only about 2x fp32, and bf16 marching, which evaluates the values near the
-surface again in fp32, gained 1.04-1.07x on the paper-size model and lost
+surface again in fp32, gained 1.01-1.07x on the paper-size model and lost
 4-26% on the shipped one (bench/HISTORY.md, Rendering).
 """
 
