@@ -98,12 +98,7 @@ class TraceSettings:
 class TraceResult:
     image: DepthNormals
     evaluations: int           # point evaluations of the SDF (marching and refinement)
-    gradient_evaluations: int  # points of the reverse-mode normal pass
     unconverged: int           # rays still marching after max_steps (drawn as misses)
-
-    @property
-    def evaluations_per_pixel(self) -> float:
-        return self.evaluations / self.image.depth.size
 
 
 def trace(origins, directions, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
@@ -209,7 +204,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     width, height = resolution
     depth, normals = np.zeros(count, np.float32), np.zeros((count, 3), np.float32)
     if dr.width(ray) == 0:
-        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations, 0, int(unconverged))
+        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations, int(unconverged))
     o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
     t1, f1, t0, f0 = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before))
     f0 = dr.select(dr.isfinite(f0), f0, -f1)  # a ray that starts inside: no sample before it
@@ -236,7 +231,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     depth[index] = np.array(t_final)
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
-    return TraceResult(image, evaluations, int(dr.width(ray)), int(unconverged))
+    return TraceResult(image, evaluations, int(unconverged))
 
 
 def refine_brackets(sdf_at, t0, f0, t1, f1, settings: TraceSettings):
