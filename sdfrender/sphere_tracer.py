@@ -42,9 +42,10 @@ compacted with ``dr.compress``):
    to features thinner along the ray than the step that crossed them;
 4. refine hits with precise evaluations of the Anderson-Bjorck variant of
    false position inside the bracket, until |f| < ``refine_tolerance`` (at
-   most ``refine_steps``). It scales the value of an end that stays twice
-   running by 1 - f_new / f_replaced; the Illinois variant used before
-   halved the staying end's value at every step and left more rays short of
+   most ``refine_steps``). Where a new point replaces the same end as the
+   one before it, the end that stays has its value scaled by
+   1 - f_new / f_replaced; the Illinois variant used before halved the
+   staying end's value at every step and left more rays short of
    the tolerance after ``refine_steps`` (9% more evaluations per frame,
    normals off a converged trace by 0.5 degrees at the 99th percentile
    instead of 0.04; bench/HISTORY.md);
@@ -267,6 +268,7 @@ def refine_brackets(sdf_at, t0, f0, t1, f1, settings: TraceSettings):
 
 
 def _anderson_bjorck(f_new, f_replaced):
-    """Anderson and Bjorck's (1973) scale for the value of the bracket's end that stays twice running."""
+    """Anderson and Bjorck's (1973) scale for the value of the bracket's end that stays while the other
+    end is replaced a second time running."""
     scale = 1.0 - f_new / f_replaced
     return dr.select(scale > 0, scale, 0.5)
