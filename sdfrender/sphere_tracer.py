@@ -184,8 +184,8 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         sphere_step = settings.step_factor * dr.minimum(base_f, settings.max_step)
         plain_step = dr.maximum(sphere_step, settings.min_step)
         relaxed_step = dr.maximum(dr.select(adjacent, relax, 1.0) * sphere_step, settings.min_step)
-        # how fast the SDF falls along the ray: from its last two samples, or after the empty-space walk
-        # (one sample) from the grid's corners
+        # how fast the SDF falls along the ray: from its last two samples, or at a first sample from the
+        # grid's corners (without a grid a first sample has none: f_before is inf, and so is the slope)
         slope = (f_before - f) / (t - t_before)
         if empty_space is not None:
             slope = dr.select(adjacent, slope, empty_space.falloff(points, d))
