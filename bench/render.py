@@ -34,11 +34,10 @@ import mitsuba as mi  # noqa: E402
 from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
-from sdfrender.empty_space import EmptySpaceGrid  # noqa: E402
 from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
-from sdfrender.sdf_evaluators import EVALUATORS, evaluate_numpy, make_evaluator  # noqa: E402
+from sdfrender.sdf_evaluators import EVALUATORS, empty_space_grid, make_evaluator  # noqa: E402
 from sdfrender.render import FRAMES_PER_TRACE, frame_groups  # noqa: E402
 from sdfrender.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
 
@@ -117,7 +116,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     for name in evaluators:
         evaluator = make_evaluator(name, field)
         start = time.perf_counter()
-        grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
+        grid = empty_space_grid(evaluator)
         grid_seconds = time.perf_counter() - start
         trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, empty_space=grid)  # compile / warm up
         seconds, evaluations, together_seconds = [], [], []

@@ -22,6 +22,15 @@ bound while it is at least the tracer's minimum step. That is the tracer's own
 assumption, applied at points already evaluated: on trained DeepSDFs it
 saved 20-29% of a frame's evaluations (most rays now make their first
 evaluation nearer the surface), with hit masks within 6 pixels of 65k.
+
+A grid may be built from an approximation of the SDF (a bf16 copy of the
+network, twice as fast here) given the precise SDF beside it: it evaluates
+up to ``ERROR_SAMPLES`` of its corners within ``NEAR_SURFACE`` of the
+surface precisely, and the corner bound allows for the largest difference
+(``value_error``; the bound's 0.9 trust leaves room for what the sample
+misses). The block classification needs no allowance: its ``safety`` of
+1.5 block diagonals is 50% wider than a 1-Lipschitz SDF needs, against
+bf16 errors of about 1e-3 near the surface.
 """
 
 from __future__ import annotations
@@ -33,11 +42,15 @@ import numpy as np
 
 MIN_ADVANCE = 1e-5  # unit-sphere units; the least step of the empty-space walk
 TRUSTED_DISTANCE = 0.1  # a learned SDF is a distance only up to its training clamp (DeepSDF's delta)
+ERROR_SAMPLES = 8192  # corners evaluated precisely to measure an approximate grid's error
+NEAR_SURFACE = 0.05  # ... among those whose value is within this of zero (the corner bound's range)
 
 
 class EmptySpaceGrid:
-    def __init__(self, may_hold_surface: np.ndarray, corner_values: np.ndarray, evaluations: int):
-        """``may_hold_surface``: (B, B, B) bool; ``corner_values``: (B + 1,)^3 SDF values at the block corners."""
+    def __init__(self, may_hold_surface: np.ndarray, corner_values: np.ndarray, evaluations: int,
+                 value_error: float = 0.0):
+        """``may_hold_surface``: (B, B, B) bool; ``corner_values``: (B + 1,)^3 SDF values at the block corners,
+        each within ``value_error`` of the precise SDF."""
         from scipy.ndimage import distance_transform_cdt
 
         import mitsuba as mi
@@ -45,6 +58,7 @@ class EmptySpaceGrid:
         self.blocks = may_hold_surface.shape[0]
         self.size = 2.0 / self.blocks
         self.evaluations = evaluations
+        self.value_error = value_error
         self.occupied_fraction = float(may_hold_surface.mean())
         if may_hold_surface.any():
             distance = distance_transform_cdt(~may_hold_surface, metric="chessboard")
@@ -56,12 +70,22 @@ class EmptySpaceGrid:
 
     @classmethod
     def from_sdf(cls, sdf, blocks: int = 128, safety: float = 1.5, coarse_blocks: tuple[int, ...] = (2, 2),
-                 trusted_distance: float = TRUSTED_DISTANCE) -> "EmptySpaceGrid":
-        """``sdf``: (N, 3) float32 numpy points -> (N,) values."""
-        from model.meshing import surface_blocks
+                 trusted_distance: float = TRUSTED_DISTANCE, precise_sdf=None) -> "EmptySpaceGrid":
+        """``sdf``: (N, 3) float32 numpy points -> (N,) values; with ``precise_sdf`` (the same kind of
+        function), ``sdf`` is an approximation of it whose error the grid measures and allows for."""
+        from model.meshing import grid_coordinates, surface_blocks
 
         found = surface_blocks(sdf, blocks, safety, coarse_blocks, trusted_distance)
-        return cls(found.may_hold_surface, found.corners, found.evaluations)
+        value_error, evaluations = 0.0, found.evaluations
+        if precise_sdf is not None:
+            near = np.argwhere(np.abs(found.corners) < NEAR_SURFACE)
+            near = near[np.random.default_rng(0).permutation(len(near))[:ERROR_SAMPLES]]
+            points = grid_coordinates(blocks)[near].astype(np.float32)
+            precise = np.clip(precise_sdf(points), -trusted_distance, trusted_distance)
+            difference = np.abs(found.corners[tuple(near.T)] - precise)
+            value_error = float(difference.max()) if len(near) else 0.0
+            evaluations += len(near)
+        return cls(found.may_hold_surface, found.corners, evaluations, value_error)
 
     def _block(self, points):
         import mitsuba as mi
@@ -83,13 +107,14 @@ class EmptySpaceGrid:
 
     def _corner_bound(self, points, cell, low, step_factor, active=True):
         """max over the corners c of each point's block (``cell``, lowest corner ``low``) of
-        step_factor * f(c) - |p - c|: free space around p. Corner values are read for ``active`` points only."""
+        step_factor * (f(c) - value_error) - |p - c|: free space around p. Corner values are read for
+        ``active`` points only."""
         import mitsuba as mi
 
         bound = mi.Float(-dr.inf)
         for offset, value in self._corner_values(cell, active).items():
             position = low + mi.Vector3f(*offset) * self.size
-            bound = dr.maximum(bound, step_factor * value - dr.norm(points - position))
+            bound = dr.maximum(bound, step_factor * (value - self.value_error) - dr.norm(points - position))
         return bound
 
     def falloff(self, points, directions):

@@ -63,9 +63,8 @@ class ShapeRenderer:
                  smooth_gt: bool = False):
         """``evaluator``: a name of :data:`~sdfrender.sdf_evaluators.EVALUATORS` for ``field``, or an
         evaluator object (e.g. :class:`~sdfrender.sdf_evaluators.AnalyticSphere`) in place of a field."""
-        from .empty_space import EmptySpaceGrid
         from .mesh_render import mesh_scene
-        from .sdf_evaluators import evaluate_numpy, make_evaluator
+        from .sdf_evaluators import empty_space_grid, make_evaluator
 
         if field is None and gt_mesh is None and isinstance(evaluator, str):
             raise RenderError("nothing to render: give a field, a mesh or both")
@@ -79,7 +78,7 @@ class ShapeRenderer:
         self.grid_seconds = 0.0
         if self.evaluator is not None:
             start = time.perf_counter()
-            self.grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(self.evaluator, points, precise=False))
+            self.grid = empty_space_grid(self.evaluator)
             self.grid_seconds = time.perf_counter() - start
             if self.grid.occupied_fraction == 0:
                 warnings.warn("the SDF has no surface inside the unit sphere: neural images will be empty", stacklevel=2)

@@ -78,6 +78,11 @@ class TorchEvaluator:
         self.precise_field = field.for_inference(torch.float32)
         self.march_bf16 = march_precision == "bf16"
         self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
+        # the empty-space grid's values: bf16 wherever the CPU computes it natively (grids twice as fast,
+        # 2-3% more marching for the corner bound's allowance for their error; bench/HISTORY.md)
+        from model.field import bf16_units
+
+        self.grid_field = self.march_field if self.march_bf16 or not bf16_units() else field.for_inference(torch.bfloat16)
         self.march_is_precise = not self.march_bf16
         self.march_error = largest_march_error(self.precise_field, self.march_field) if self.march_bf16 else 0.0
         self.name = "torch-bf16" if self.march_bf16 else "torch"
@@ -85,6 +90,18 @@ class TorchEvaluator:
 
     def _sdf_with_graph(self, points: torch.Tensor) -> torch.Tensor:
         return self.precise_field.in_chunks(points.T, self.chunk)
+
+    def grid_sdfs(self):
+        """The (N, 3) numpy -> (N,) SDF the empty-space grid is built from, and the precise one beside it
+        (None where the two are the same)."""
+        def numpy_sdf(field):
+            def sdf(points: np.ndarray) -> np.ndarray:
+                with torch.no_grad():
+                    return field.in_chunks(torch.from_numpy(points), self.chunk).numpy()
+            return sdf
+
+        precise = None if self.grid_field is self.precise_field else numpy_sdf(self.precise_field)
+        return numpy_sdf(self.grid_field), precise
 
     def __call__(self, points, precise: bool = True):
         import mitsuba as mi
@@ -151,6 +168,17 @@ def make_evaluator(name: str, field):
     if name == "torch-bf16":
         return TorchEvaluator(field, march_precision="bf16")
     raise ValueError(f"unknown evaluator {name!r} (choose from {', '.join(EVALUATORS)})")
+
+
+def empty_space_grid(evaluator):
+    """The :class:`~sdfrender.empty_space.EmptySpaceGrid` of an evaluator's field: from its ``grid_sdfs``
+    where it has them (the torch evaluators), else from its marching values."""
+    from .empty_space import EmptySpaceGrid
+
+    if hasattr(evaluator, "grid_sdfs"):
+        sdf, precise = evaluator.grid_sdfs()
+        return EmptySpaceGrid.from_sdf(sdf, precise_sdf=precise)
+    return EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
 
 
 def evaluate_numpy(evaluator, points: np.ndarray, precise: bool = True) -> np.ndarray:

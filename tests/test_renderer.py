@@ -93,6 +93,52 @@ def test_the_corner_bound_never_exceeds_the_free_space(shape):
     assert (bound[occupied] <= distance[occupied] + 1e-6).all()
 
 
+def test_a_grid_of_approximate_values_allows_for_their_measured_error():
+    """Built from an SDF that overestimates the sphere's by 2e-3, with the exact one beside it, the grid
+    measures that error on its corners and its corner bound stays within the true free space; without the
+    exact SDF it trusts the values as they are and exceeds it."""
+    import drjit as dr
+
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+
+    sphere = AnalyticSphere(RADIUS, CENTRE)
+
+    def exact(points):
+        return evaluate_numpy(sphere, points)
+
+    def overestimate(points):
+        return exact(points) + 2e-3
+
+    allowing = EmptySpaceGrid.from_sdf(overestimate, precise_sdf=exact)
+    trusting = EmptySpaceGrid.from_sdf(overestimate)
+    assert allowing.value_error == pytest.approx(2e-3, rel=1e-3) and trusting.value_error == 0.0
+    points = np.random.default_rng(0).uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
+    at = mi.Vector3f(points.T)
+    distance = np.abs(exact(points))
+    for grid, within in ((allowing, True), (trusting, False)):
+        cell, index = grid._block(at)
+        occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
+        bound = np.array(grid._corner_bound(at, cell, mi.Vector3f(cell) * grid.size - 1.0, 1.0))
+        assert (bound[occupied] <= distance[occupied] + 1e-6).all() == within
+
+
+def test_the_torch_evaluator_builds_its_grid_in_bf16_only_where_the_cpu_computes_it(monkeypatch):
+    """Where bf16 is native the grid's values come from the bf16 copy, measured against fp32; elsewhere
+    from the fp32 field itself, with nothing to allow for."""
+    import model.field
+    from sdfrender.sdf_evaluators import TorchEvaluator
+
+    field = random_field(resolve_spec("deepsdf-cpu").network)
+    for units, bf16 in ((["AVX-512 BF16"], True), ([], False)):
+        monkeypatch.setattr(model.field, "bf16_units", lambda: units)
+        evaluator = TorchEvaluator(field)
+        sdf, precise = evaluator.grid_sdfs()
+        assert (evaluator.grid_field.dtype == torch.bfloat16) == bf16 and (precise is not None) == bf16
+        points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
+        assert np.abs(sdf(points) - evaluator.precise_field.evaluate(points)).max() < (0.05 if bf16 else 1e-6)
+
+
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
 def test_the_corner_bound_changes_nothing_but_the_cost(shape):
     """With the corner values hidden (zero: no bound) rays evaluate the SDF as soon as they reach a block
