@@ -176,7 +176,8 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
         "shape": label, "rig": rig.to_dict(), "evaluator": evaluator if field is not None else None,
         "gt_mesh": str(gt_mesh) if gt_mesh is not None else None,
         "empty_space_grid": {"seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
-                             "occupied_fraction": renderer.grid.occupied_fraction} if renderer.grid else None,
+                             "occupied_fraction": renderer.grid.occupied_fraction,
+                             "value_error": renderer.grid.value_error} if renderer.grid else None,
         "image_metrics": shape_metrics(scored) if scored else None,
         "frames": frames,
     }

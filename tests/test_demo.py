@@ -59,6 +59,16 @@ def test_a_second_demo_run_reuses_everything(demo):
     assert render.stat().st_mtime_ns == stamp
 
 
+def test_the_demo_records_the_empty_space_grid_it_traced_with(demo):
+    """render.json names the grid's cost and the error of its values (bf16 where the CPU computes bf16)."""
+    from model.field import bf16_units
+
+    render = demo / "experiment" / "eval" / "renders" / "cc0" / "spot" / "render.json"
+    grid = json.loads(render.read_text())["empty_space_grid"]
+    assert grid["sdf_evaluations"] > 0 and 0 < grid["occupied_fraction"] < 1
+    assert (grid["value_error"] > 0) == bool(bf16_units()) and grid["value_error"] < 0.01
+
+
 def test_the_demo_report_shows_every_image_in_a_browser(demo):
     """Headless Chromium loads report.html offline; its load handler counts broken images; a screenshot is kept."""
     report = demo / "experiment" / "eval" / "report.html"
