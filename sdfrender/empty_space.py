@@ -80,10 +80,9 @@ class EmptySpaceGrid:
         if precise_sdf is not None:
             near = np.argwhere(np.abs(found.corners) < NEAR_SURFACE)
             near = near[np.random.default_rng(0).permutation(len(near))[:ERROR_SAMPLES]]
-            points = grid_coordinates(blocks)[near].astype(np.float32)
-            precise = np.clip(precise_sdf(points), -trusted_distance, trusted_distance)
-            difference = np.abs(found.corners[tuple(near.T)] - precise)
-            value_error = float(difference.max()) if len(near) else 0.0
+            value_error = largest_error_near_surface(
+                grid_coordinates(blocks)[near].astype(np.float32), found.corners[tuple(near.T)],
+                lambda points: np.clip(precise_sdf(points), -trusted_distance, trusted_distance))
             evaluations += len(near)
         return cls(found.may_hold_surface, found.corners, evaluations, value_error)
 
@@ -117,14 +116,15 @@ class EmptySpaceGrid:
             bound = dr.maximum(bound, step_factor * (value - self.value_error) - dr.norm(points - position))
         return bound
 
-    def falloff(self, points, directions):
+    def falloff(self, points, directions, active=True):
         """How fast the trilinear interpolation of each point's block corners falls along its direction:
-        -(gradient . direction), the slope the tracer's secant step takes where a ray has one sample."""
+        -(gradient . direction), the slope the tracer's secant step takes where a ray has one sample.
+        Corner values are read for ``active`` points only."""
         import mitsuba as mi
 
         cell, _ = self._block(points)
         u = dr.clip((points + 1.0) / self.size - mi.Vector3f(cell), 0.0, 1.0)  # position inside the block
-        f = self._corner_values(cell)
+        f = self._corner_values(cell, active)
 
         def lerp(a, b, weight):
             return a + (b - a) * weight
@@ -161,3 +161,12 @@ class EmptySpaceGrid:
         t = mi.Float(t)
         return dr.while_loop(state=(t, step_before_far(t)), cond=lambda t, length: length > 0,
                              body=lambda t, length: (t + length, step_before_far(t + length)))[0]
+
+
+def largest_error_near_surface(points: np.ndarray, values: np.ndarray, precise_sdf, near: float = NEAR_SURFACE) -> float:
+    """The largest |values - precise_sdf(points)| over the (N, 3) points whose value is within ``near`` of
+    zero; 0 if there are none."""
+    close = np.abs(values) < near
+    if not close.any():
+        return 0.0
+    return float(np.abs(values[close] - precise_sdf(points[close])).max())

@@ -23,6 +23,8 @@ surface again in fp32, gained 1.01-1.07x on the paper-size model and lost
 
 from __future__ import annotations
 
+import functools
+
 import drjit as dr
 import numpy as np
 import torch
@@ -94,14 +96,8 @@ class TorchEvaluator:
     def grid_sdfs(self):
         """The (N, 3) numpy -> (N,) SDF the empty-space grid is built from, and the precise one beside it
         (None where the two are the same)."""
-        def numpy_sdf(field):
-            def sdf(points: np.ndarray) -> np.ndarray:
-                with torch.no_grad():
-                    return field.in_chunks(torch.from_numpy(points), self.chunk).numpy()
-            return sdf
-
-        precise = None if self.grid_field is self.precise_field else numpy_sdf(self.precise_field)
-        return numpy_sdf(self.grid_field), precise
+        precise = None if self.grid_field is self.precise_field else functools.partial(self.precise_field.evaluate, chunk=self.chunk)
+        return functools.partial(self.grid_field.evaluate, chunk=self.chunk), precise
 
     def __call__(self, points, precise: bool = True):
         import mitsuba as mi
@@ -134,16 +130,13 @@ class CoopVecEvaluator:
         return network(points)
 
 
-def largest_march_error(precise_field, march_field, count: int = 65536, near: float = 0.05) -> float:
+def largest_march_error(precise_field, march_field, count: int = 65536) -> float:
     """The largest |march - precise| SDF difference over ``count`` seeded random points of
-    [-1, 1]^3 whose marching value lies within ``near`` of zero."""
-    points = torch.rand(count, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    with torch.no_grad():
-        march = march_field.in_chunks(points, 4096)
-        close = march.abs() < near
-        if not close.any():
-            return 0.0
-        return float((march[close] - precise_field.in_chunks(points[close], 4096)).abs().max())
+    [-1, 1]^3 whose marching value lies near the surface (:func:`~sdfrender.empty_space.largest_error_near_surface`)."""
+    from .empty_space import largest_error_near_surface
+
+    points = (torch.rand(count, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1).numpy()
+    return largest_error_near_surface(points, march_field.evaluate(points, 4096), lambda close: precise_field.evaluate(close, 4096))
 
 
 def resolve_evaluator(name: str) -> str:

@@ -188,7 +188,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         # grid's corners (without a grid a first sample has none: f_before is inf, and so is the slope)
         slope = (f_before - f) / (t - t_before)
         if empty_space is not None:
-            slope = dr.select(adjacent, slope, empty_space.falloff(points, d))
+            slope = dr.select(adjacent, slope, empty_space.falloff(points, d, active=~adjacent))
         secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
         secant = ~failed & dr.isfinite(slope) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
         step = dr.select(secant, secant_step, relaxed_step)

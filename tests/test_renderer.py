@@ -212,7 +212,7 @@ def test_grid_slopes_at_a_rays_first_sample_change_nothing_but_the_cost(shape, m
     sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
     grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
     with_slopes = trace_view(sdf, rig, 2, grid)
-    monkeypatch.setattr(EmptySpaceGrid, "falloff", lambda self, points, directions: dr.zeros(mi.Float, dr.width(points)))
+    monkeypatch.setattr(EmptySpaceGrid, "falloff", lambda self, points, directions, active=True: dr.zeros(mi.Float, dr.width(points)))
     without = trace_view(sdf, rig, 2, grid)
     assert (with_slopes.image.hit == without.image.hit).all()
     hit = with_slopes.image.hit
