@@ -7,7 +7,10 @@ a plain linear output layer and tanh. Dropout's 1/(1-p) scaling is applied
 to the weights that read a dropped-out layer (``ReluDropout``); in bf16
 inference on the CPU a hidden layer's matmul, bias and ReLU are one oneDNN
 call (``_fuses_bias_and_relu``), and in fp32 inference where that call is
-the faster on this CPU (timed once per layer shape). With input
+the faster on this CPU (timed once per layer shape). Inference here means
+no weight needs a gradient: the points (normals) and a per-shape code
+(fitting) may, and the fused layers' backward pass takes the same oneDNN
+call for its matmul (``_FusedLinearRelu``). With input
 259 (latent 256 + xyz), 8 x 512 and latent_in (4,) it has 1,843,195
 parameters.
 
@@ -51,15 +54,16 @@ class DeepSDFDecoder(nn.Module):
         last = len(self.layers) - 1
         for index, layer in enumerate(self.layers):
             if index == 0:
-                x = _joined_linear(layer.weight, layer.bias, inputs)
-            elif index < last and index not in self.latent_in and _fuses_bias_and_relu(x, layer.weight, self.relu_dropout):
-                x = _LINEAR_POINTWISE(x, layer.weight, layer.bias, "relu", [], "")  # its ReLU included
-                continue
+                parts, weight = inputs, layer.weight
             else:
+                parts = [x, *inputs] if index in self.latent_in else [x]
                 # the previous layer's dropout left its 1/(1-p) scaling to the columns that read it
                 weight = _scale_columns(layer.weight, x.shape[-1], self.relu_dropout.output_scale)
-                parts = [x, *inputs] if index in self.latent_in else [x]
-                x = _joined_linear(weight, layer.bias, parts)
+            joined = _join(weight, layer.bias, parts)
+            if index < last and _fuses_bias_and_relu(*joined, self.relu_dropout):
+                x = _fused_linear_relu(*joined)  # its ReLU included
+                continue
+            x = _linear(*joined)
             if index < last:
                 x = self.relu_dropout(x)
         return torch.tanh(x)[..., 0]
@@ -69,14 +73,82 @@ class DeepSDFDecoder(nn.Module):
 _LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
 
-def _fuses_bias_and_relu(x: torch.Tensor, weight: torch.Tensor, relu_dropout: ReluDropout) -> bool:
-    """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no autograd graph, no
-    dropout) in bf16, where it made SDF calls 1.17-1.27x faster with the same values, or in fp32
-    where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD EPYC (values within
-    2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
-    return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == weight.dtype
-            and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and x.requires_grad)
-            and (x.dtype == torch.bfloat16 or _fused_is_faster(x.dtype, tuple(weight.shape))))
+def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu_dropout: ReluDropout) -> bool:
+    """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no weight needs a gradient,
+    no dropout, one bias for all points) in bf16, where it made SDF calls 1.17-1.27x faster with the
+    same values, or in fp32 where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD
+    EPYC (values within 2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
+    return (_LINEAR_POINTWISE is not None and inputs.device.type == "cpu" and inputs.dtype == weight.dtype
+            and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and weight.requires_grad)
+            and not torch.is_autocast_enabled("cpu") and bias.shape[:-1].numel() == 1
+            and (inputs.dtype == torch.bfloat16 or _fused_is_faster(inputs.dtype, tuple(weight.shape))))
+
+
+def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:
+    """weight with its first ``columns`` input columns multiplied by scale."""
+    if scale == 1.0:
+        return weight
+    if columns == weight.shape[1]:
+        return weight * scale
+    return torch.cat([weight[:, :columns] * scale, weight[:, columns:]], dim=1)
+
+
+def _join(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """linear(cat(parts), weight, bias) for parts (B, P or 1, width) as one matmul's (inputs, weight,
+    bias): the parts given per point are joined, the encoded point to its own precision where it is
+    finer than the weights' (bf16 inference; ``model.encoding.finer_point``); a part given once per
+    shape (B, 1, width) joins the bias, which is then (B, 1, out)."""
+    points = max(part.shape[-2] for part in parts)
+    columns = weight.split([part.shape[-1] for part in parts], dim=1)
+    shared = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] < points]
+    varying = [finer_point(part, part_weight, dim=1) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
+    # joined in the narrowest dtype among them (bf16 under autocast), which the matmul computes in anyway
+    dtype = min((part.dtype for part, _ in varying), key=lambda dtype: torch.finfo(dtype).bits)
+    inputs = torch.cat([part.to(dtype) for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
+    varying_weight = torch.cat([part_weight for _, part_weight in varying], dim=1) if len(varying) > 1 else varying[0][1]
+    if not shared:
+        return inputs, varying_weight, bias
+    # the per-shape term in at least fp32 (a bf16 sum of 256 products, or under bf16 autocast a
+    # matmul, would round it before it joins the bias); it is B x width products, not B x P
+    wide = torch.promote_types(weight.dtype, torch.float32)
+    shape_bias = bias.to(wide) + sum((part.to(wide)[..., None, :] * part_weight.to(wide)).sum(dim=-1) for part, part_weight in shared)
+    return inputs, varying_weight, shape_bias.to(varying_weight.dtype)
+
+
+def _linear(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """inputs @ weight.T + bias, for a bias per shape (B, 1, out) too, added inside the matmul."""
+    if bias.dim() == 1:
+        return F.linear(inputs, weight, bias)
+    return torch.baddbmm(bias, inputs, weight.t().expand(len(inputs), -1, -1))
+
+
+def _fused_linear_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """relu(inputs @ weight.T + bias) in one oneDNN call, differentiable for the inputs and the bias."""
+    flat, weight, bias = inputs.reshape(-1, inputs.shape[-1]), weight.contiguous(), bias.reshape(-1)
+    if torch.is_grad_enabled() and (inputs.requires_grad or bias.requires_grad):
+        output = _FusedLinearRelu.apply(flat, weight, bias)
+    else:
+        output = _LINEAR_POINTWISE(flat, weight, bias, "relu", [], "")
+    return output.view(*inputs.shape[:-1], weight.shape[0])
+
+
+class _FusedLinearRelu(torch.autograd.Function):
+    """The fused layer with a backward pass for its inputs and bias (not its weight), whose matmul
+    is oneDNN's too: normals 1.3x faster on the paper-size DeepSDF than through addmm's backward
+    (bench/HISTORY.md)."""
+
+    @staticmethod
+    def forward(ctx, inputs, weight, bias):
+        output = _LINEAR_POINTWISE(inputs, weight, bias, "relu", [], "")
+        ctx.save_for_backward(output, weight)
+        return output
+
+    @staticmethod
+    def backward(ctx, grad):
+        output, weight = ctx.saved_tensors
+        grad = torch.ops.aten.threshold_backward(grad, output, 0)  # through the ReLU
+        grad_inputs = _LINEAR_POINTWISE(grad, weight.t().contiguous(), None, "none", [], "") if ctx.needs_input_grad[0] else None
+        return grad_inputs, None, grad.sum(0) if ctx.needs_input_grad[2] else None
 
 
 @functools.cache
@@ -94,34 +166,3 @@ def _fused_is_faster(dtype: torch.dtype, shape: tuple[int, int]) -> bool:
         fused = best(lambda: _LINEAR_POINTWISE(x, weight, bias, "relu", [], ""))
         plain = best(lambda: torch.relu_(torch.addmm(bias, x, weight.t())))
     return fused < plain
-
-
-def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:
-    """weight with its first ``columns`` input columns multiplied by scale."""
-    if scale == 1.0:
-        return weight
-    if columns == weight.shape[1]:
-        return weight * scale
-    return torch.cat([weight[:, :columns] * scale, weight[:, columns:]], dim=1)
-
-
-def _joined_linear(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> torch.Tensor:
-    """linear(cat(parts), weight, bias) for parts (B, P or 1, width): the parts given per point
-    share one matmul, the encoded point to its own precision where it is finer than the weights'
-    (bf16 inference; ``model.encoding.finer_point``); a part given once per shape (B, 1, width)
-    joins the bias, added inside the matmul."""
-    points = max(part.shape[-2] for part in parts)
-    columns = weight.split([part.shape[-1] for part in parts], dim=1)
-    shared = [(part, part_weight) for part, part_weight in zip(parts, columns) if part.shape[-2] < points]
-    varying = [finer_point(part, part_weight, dim=1) for part, part_weight in zip(parts, columns) if part.shape[-2] == points]
-    # joined in the narrowest dtype among them (bf16 under autocast), which the matmul computes in anyway
-    dtype = min((part.dtype for part, _ in varying), key=lambda dtype: torch.finfo(dtype).bits)
-    inputs = torch.cat([part.to(dtype) for part, _ in varying], dim=-1) if len(varying) > 1 else varying[0][0]
-    varying_weight = torch.cat([part_weight for _, part_weight in varying], dim=1) if len(varying) > 1 else varying[0][1]
-    if not shared:
-        return F.linear(inputs, varying_weight, bias)
-    # the per-shape term in at least fp32 (a bf16 sum of 256 products, or under bf16 autocast a
-    # matmul, would round it before it joins the bias); it is B x width products, not B x P
-    wide = torch.promote_types(weight.dtype, torch.float32)
-    shape_bias = bias.to(wide) + sum((part.to(wide)[..., None, :] * part_weight.to(wide)).sum(dim=-1) for part, part_weight in shared)
-    return torch.baddbmm(shape_bias.to(varying_weight.dtype), inputs, varying_weight.t().expand(len(inputs), -1, -1))

@@ -198,7 +198,7 @@ def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values
         fused_values = field(batch).float()
         monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", None)
         plain_values = field(batch).float()
-    assert len(calls) == 2  # the hidden layers of 4 that neither read the input nor are the last
+    assert len(calls) == 4  # every hidden layer, the two that read the input (and a per-shape bias) too
     assert (fused_values - plain_values).abs().max() <= 1e-2  # at most a bf16 rounding step apart
 
 
@@ -218,8 +218,57 @@ def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch
         values = field(batch)
         monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", None)
         plain_values = field(batch)
-    assert len(calls) == (2 if faster else 0) and timed == [(11, 64), (64, 64)]  # the two that neither read the input nor are last
+    # every hidden layer, timed by its matmul's shape: the input (encoded point 21 wide; the code joins the
+    # bias), 11 wide; the input again beside those 11; 64 wide
+    assert len(calls) == (4 if faster else 0) and timed == [(64, 21), (11, 64), (64, 32), (64, 64)]
     assert (values - plain_values).abs().max() <= 1e-6
+
+
+@pytest.mark.parametrize("variant", ["deepsdf", "pe", "self_pe", "local"])
+def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, variant):
+    import model.decoder as decoder
+
+    if decoder._LINEAR_POINTWISE is None:
+        pytest.skip("this torch has no oneDNN fused linear")
+    monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
+    model = build(variant)
+    field = ShapeField(model, 1).for_inference(torch.float32)
+    network = model.network.eval().requires_grad_(False)  # test-time fitting: a frozen network, a code to fit
+    code = model.codes.latent(torch.tensor([1]))[:, None].detach()
+
+    def gradients():
+        batch = points(300).requires_grad_(True)
+        field(batch).square().sum().backward()
+        fitted = code.clone().requires_grad_(True)
+        codes = fitted.expand(-1, 300, -1) if model.codes.local else fitted
+        features = network.encoding(points(300, seed=1)[None])
+        network(codes, features).square().sum().backward()
+        return batch.grad, fitted.grad
+
+    calls = []
+    fused = decoder._LINEAR_POINTWISE
+    monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", lambda *args: calls.append(args[3]) or fused(*args))
+    fused_gradients = gradients()
+    monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", None)
+    plain_gradients = gradients()
+    assert calls.count("none") >= 3 + (not model.codes.local)  # backward passes took the oneDNN matmul
+    for fused_gradient, plain_gradient in zip(fused_gradients, plain_gradients):
+        assert torch.allclose(fused_gradient, plain_gradient, rtol=1e-4, atol=1e-6)
+
+
+def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
+    import model.decoder as decoder
+
+    if decoder._LINEAR_POINTWISE is None:
+        pytest.skip("this torch has no oneDNN fused linear")
+    monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
+    calls = []
+    monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", lambda *args: calls.append(1))
+    field = ShapeField(build("pe"), 1)
+    field.model.requires_grad_(False)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        values = field(points(64).requires_grad_(True))
+    assert not calls and values.dtype == torch.bfloat16  # fitting in bf16 stays bf16 (model.fitting)
 
 
 def test_the_fused_layer_choice_is_timed_once_per_shape():
