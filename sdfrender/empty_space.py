@@ -116,10 +116,10 @@ class EmptySpaceGrid:
             bound = dr.maximum(bound, step_factor * (value - self.value_error) - dr.norm(points - position))
         return bound
 
-    def falloff(self, points, directions, active=True):
-        """How fast the trilinear interpolation of each point's block corners falls along its direction:
-        -(gradient . direction), the slope the tracer's secant step takes where a ray has one sample.
-        Corner values are read for ``active`` points only."""
+    def interpolate(self, points, directions, active=True):
+        """The trilinear interpolation of each point's block corners at the point, and how fast it falls
+        along its direction (-(gradient . direction)): the value and slope the tracer takes for a sample
+        it has not evaluated. Corner values are read for ``active`` points only."""
         import mitsuba as mi
 
         cell, _ = self._block(points)
@@ -129,12 +129,14 @@ class EmptySpaceGrid:
         def lerp(a, b, weight):
             return a + (b - a) * weight
 
+        along_x = {(y, z): lerp(f[0, y, z], f[1, y, z], u.x) for y in (0, 1) for z in (0, 1)}
+        value = lerp(lerp(along_x[0, 0], along_x[1, 0], u.y), lerp(along_x[0, 1], along_x[1, 1], u.y), u.z)
         # each partial derivative: the difference across its axis, bilinearly weighted over the other two
         gradient = mi.Vector3f(
             lerp(lerp(f[1, 0, 0] - f[0, 0, 0], f[1, 0, 1] - f[0, 0, 1], u.z), lerp(f[1, 1, 0] - f[0, 1, 0], f[1, 1, 1] - f[0, 1, 1], u.z), u.y),
             lerp(lerp(f[0, 1, 0] - f[0, 0, 0], f[0, 1, 1] - f[0, 0, 1], u.z), lerp(f[1, 1, 0] - f[1, 0, 0], f[1, 1, 1] - f[1, 0, 1], u.z), u.x),
             lerp(lerp(f[0, 0, 1] - f[0, 0, 0], f[0, 1, 1] - f[0, 1, 0], u.y), lerp(f[1, 0, 1] - f[1, 0, 0], f[1, 1, 1] - f[1, 1, 0], u.y), u.x))
-        return -dr.dot(gradient, directions) / self.size
+        return value, -dr.dot(gradient, directions) / self.size
 
     def advance(self, origins, directions, t, far, step_factor: float, min_step: float):
         """Move each ray's t forward through empty blocks, and through the others by their corners' bound

@@ -26,20 +26,28 @@ compacted with ``dr.compress``):
    ``max_secant_step``: near the surface, where sphere steps shrink to the
    minimum step, rays approaching at a slant reach it in one or two steps
    instead of creeping (about a third fewer evaluations per frame on the
-   trained DeepSDFs measured; bench/render.py). A ray's first sample after
-   the empty-space walk has none before it; there the slope is the grid's:
-   the trilinear interpolation of its block's corner values, differentiated
-   along the ray (8-11% fewer evaluations per frame on the trained DeepSDFs
-   measured, the same hit masks; bench/HISTORY.md). Like the minimum step, this
+   trained DeepSDFs measured; bench/render.py). Like the minimum step, this
    can cross a feature thinner along the ray than the step without seeing
    it. With an empty-space grid, rays skip the blocks that hold no surface
    without evaluating the SDF, and move through the others by the free
-   space their corner values promise while that is at least a minimum step;
+   space their corner values promise while that is at least a minimum step.
+   Where a ray leaves that walk it has no sample before it, and the grid's
+   trilinear interpolation of its block's corners stands in for one: its
+   value (less the grid's measured error) and its slope along the ray. Where
+   they promise a secant step the ray jumps to its end without evaluating
+   the SDF where the walk left it (14-18% fewer evaluations per frame on
+   the trained DeepSDFs measured, the same hit masks); elsewhere the slope
+   gives the first evaluated sample its secant step (8-11% fewer before the
+   jumps; bench/HISTORY.md);
 3. a hit is a sign change: the last two samples bracket the surface. A ray
    that leaves the sphere is a miss, and so is one still marching after
    ``max_steps`` (counted as unconverged). Grazing rays that pass close to
    the surface without crossing it stay misses, so silhouettes are exact up
-   to features thinner along the ray than the step that crossed them;
+   to features thinner along the ray than the step that crossed them. A
+   bracket from a grid sample holds the surface only if the SDF there is
+   outside, as the walk trusts; where refinement shows it is not, the ray
+   is refined again from its last sample (or the sphere), as a ray whose
+   first sample is inside;
 4. refine hits with precise evaluations of the Anderson-Bjorck variant of
    false position inside the bracket, until |f| < ``refine_tolerance`` (at
    most ``refine_steps``). Where a new point replaces the same end as the
@@ -147,7 +155,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     risky = dr.zeros(mi.Bool, dr.width(ray))  # the last step was over-relaxed beyond the plain one
 
     hit = dr.zeros(mi.Bool, count)
-    hit_t, hit_f, hit_t_before, hit_f_before = (dr.zeros(Float, count) for _ in range(4))
+    hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer = (dr.zeros(Float, count) for _ in range(5))
     evaluations = 0
     band = settings.precise_band_of(evaluator)
     for _ in range(settings.max_steps):  # 2.-3. march the still active rays
@@ -164,6 +172,16 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
                     dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, risky, o, d))
             if dr.width(ray) == 0:
                 break
+        adjacent = dr.isfinite(f_before)  # the last sample is the one just before this one
+        jumped = dr.zeros(mi.Bool, dr.width(ray))
+        t_outer = t_before  # where a bracket from a grid sample falls back to (the last sample, or the sphere)
+        if empty_space is not None:
+            grid_f, grid_slope, jump = _grid_samples(empty_space, o + d * t, d, ~adjacent, settings)
+            jumped = dr.isfinite(jump) & (t + jump < far)
+            t_before, f_before = dr.select(jumped, t, t_before), dr.select(jumped, grid_f, f_before)
+            t = dr.select(jumped, t + jump, t)
+            risky &= ~jumped
+            adjacent |= jumped
         points = o + d * t
         f = evaluator(points, False)
         evaluations += dr.width(ray)
@@ -172,11 +190,11 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
             if dr.width(near):
                 dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
                 evaluations += dr.width(near)
-        adjacent = dr.isfinite(f_before)  # the last sample is the one just before this one
         # an over-relaxed step is only safe if the spheres of the two samples overlap; else step back
         failed = risky & adjacent & (f + f_before < t - t_before)
         crossed = ~failed & (f < 0)
-        for target, value in ((hit_t, t), (hit_f, f), (hit_t_before, t_before), (hit_f_before, f_before)):
+        for target, value in ((hit_t, t), (hit_f, f), (hit_t_before, t_before), (hit_f_before, f_before),
+                              (hit_t_outer, dr.select(jumped, t_outer, dr.nan))):
             dr.scatter(target, value, ray, crossed)
         dr.scatter(hit, True, ray, crossed)
         relax = dr.select(failed, 1.0, relax)
@@ -188,7 +206,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         # grid's corners (without a grid a first sample has none: f_before is inf, and so is the slope)
         slope = (f_before - f) / (t - t_before)
         if empty_space is not None:
-            slope = dr.select(adjacent, slope, empty_space.falloff(points, d, active=~adjacent))
+            slope = dr.select(adjacent, slope, grid_slope)
         secant_step = dr.minimum(f / slope + 0.5 * settings.min_step, settings.max_secant_step)
         secant = ~failed & dr.isfinite(slope) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
         step = dr.select(secant, secant_step, relaxed_step)
@@ -197,7 +215,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         ray, far, t_before, f_before, relax, risky = (
             dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax, risky))
         t = dr.minimum(t_before + dr.gather(Float, step, keep), far)
-        dr.eval(ray, far, t, t_before, f_before, relax, risky, hit, hit_t, hit_f, hit_t_before, hit_f_before)
+        dr.eval(ray, far, t, t_before, f_before, relax, risky, hit, hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer)
     unconverged = dr.width(ray)
 
     # 4. refine the hits inside their brackets [t0 (f0 >= 0), t1 (f1 < 0)]
@@ -207,14 +225,16 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     if dr.width(ray) == 0:
         return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations, int(unconverged))
     o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
-    t1, f1, t0, f0 = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before))
+    t1, f1, t0, f0, t_outer = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer))
     f0 = dr.select(dr.isfinite(f0), f0, -f1)  # a ray that starts inside: no sample before it
 
     def sdf_at(active, t):
         return evaluator(dr.gather(mi.Vector3f, o, active) + dr.gather(mi.Vector3f, d, active) * t, True)
 
+    t_grid = Float(t0)
     t0, f0, t1, f1, refinements = refine_brackets(sdf_at, t0, f0, t1, f1, settings)
     evaluations += refinements
+    evaluations += _rebracket_below_grid_samples(sdf_at, t_grid, t_outer, t0, f0, t1, f1, settings)
     t_estimate = dr.clip(t1 - f1 * (t1 - t0) / (f1 - f0), dr.minimum(t0, t1), dr.maximum(t0, t1))
     t_estimate = dr.select(dr.isfinite(t_estimate), t_estimate, t1)
     bracket = dr.abs(t1 - t0)
@@ -233,6 +253,19 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
     return TraceResult(image, evaluations, int(unconverged))
+
+
+def _grid_samples(empty_space, points, directions, active, settings: TraceSettings):
+    """The empty-space grid's stand-in for a sample at ``active`` rays' points, which have none just
+    before them: its corners' interpolation less their measured error, its slope along the ray, and the
+    secant step that promises where it is longer than a plain step (else inf), which the ray takes
+    without evaluating the SDF there."""
+    value, slope = empty_space.interpolate(points, directions, active)
+    value = value - empty_space.value_error
+    secant = dr.minimum(value / slope + 0.5 * settings.min_step, settings.max_secant_step)
+    plain = dr.maximum(settings.step_factor * dr.minimum(value, settings.max_step), settings.min_step)
+    takes = active & (value > 0) & (slope > settings.min_secant_slope) & (secant > plain)
+    return value, slope, dr.select(takes, secant, dr.inf)
 
 
 def refine_brackets(sdf_at, t0, f0, t1, f1, settings: TraceSettings):
@@ -265,6 +298,30 @@ def refine_brackets(sdf_at, t0, f0, t1, f1, settings: TraceSettings):
         active = dr.gather(mi.UInt32, active, dr.compress(dr.abs(f_new) > settings.refine_tolerance))
         dr.eval(t0, f0, t1, f1, last_inside, active)
     return t0, f0, t1, f1, evaluations
+
+
+def _rebracket_below_grid_samples(sdf_at, t_grid, t_outer, t0, f0, t1, f1, settings: TraceSettings) -> int:
+    """Brackets whose outer end is a grid sample (``t_outer`` finite: the ray jumped from it) hold the
+    surface only if the SDF there is >= 0, as the empty-space walk trusts. Where refinement never moved
+    that end and did not converge, evaluate it; where it is inside after all, refine [t_outer, t_grid]
+    instead, as for a ray whose first sample is inside. Updates the brackets in place; the evaluations."""
+    import mitsuba as mi
+
+    doubtful = dr.compress(dr.isfinite(t_outer) & (t0 == t_grid) & (dr.abs(f1) > settings.refine_tolerance))
+    if dr.width(doubtful) == 0:
+        return 0
+    t_inside = dr.gather(mi.Float, t_grid, doubtful)
+    f_inside = sdf_at(doubtful, t_inside)
+    inside = dr.compress(f_inside < 0)
+    rays = dr.gather(mi.UInt32, doubtful, inside)
+    if dr.width(rays) == 0:
+        return dr.width(doubtful)
+    b1, c1 = dr.gather(mi.Float, t_inside, inside), dr.gather(mi.Float, f_inside, inside)
+    b0 = dr.gather(mi.Float, t_outer, rays)
+    b0, c0, b1, c1, refinements = refine_brackets(lambda active, t: sdf_at(dr.gather(mi.UInt32, rays, active), t), b0, -c1, b1, c1, settings)
+    for target, value in ((t0, b0), (f0, c0), (t1, b1), (f1, c1)):
+        dr.scatter(target, value, rays)
+    return dr.width(doubtful) + refinements
 
 
 def _anderson_bjorck(f_new, f_replaced):

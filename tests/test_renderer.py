@@ -182,9 +182,10 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
     assert secant_steps.evaluations < 0.8 * sphere_steps.evaluations
 
 
-def test_the_grid_falloff_is_exact_for_a_linear_field():
-    """The trilinear interpolation of corner values reproduces a linear field, so its slope along any
-    direction is the field's own, at any point of any block (a mix-up of axes or corners would break it)."""
+def test_the_grid_interpolation_is_exact_for_a_linear_field():
+    """The trilinear interpolation of corner values reproduces a linear field, so its value and its slope
+    along any direction are the field's own, at any point of any block (a mix-up of axes or corners would
+    break it)."""
     from sdfrender.empty_space import EmptySpaceGrid
 
     blocks, gradient, offset = 16, np.array([0.3, -0.7, 0.5]), 0.05
@@ -195,14 +196,16 @@ def test_the_grid_falloff_is_exact_for_a_linear_field():
     points = rng.uniform(-1.0, 1.0, (10_000, 3)).astype(np.float32)
     directions = rng.normal(size=(10_000, 3))
     directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
-    falloff = np.array(grid.falloff(mi.Vector3f(points.T), mi.Vector3f(directions.T)))
+    value, falloff = (np.array(part) for part in grid.interpolate(mi.Vector3f(points.T), mi.Vector3f(directions.T)))
+    assert np.abs(value - (points @ gradient + offset)).max() < 1e-5
     assert np.abs(falloff + directions @ gradient).max() < 1e-4
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
-def test_grid_slopes_at_a_rays_first_sample_change_nothing_but_the_cost(shape, monkeypatch):
-    """With the grid's slope hidden (zero: no secant step from a ray's first sample), the same image
-    from more evaluations."""
+def test_grid_samples_where_rays_leave_the_walk_change_nothing_but_the_cost(shape, monkeypatch):
+    """Where a ray leaves the empty-space walk, the grid's interpolated value and slope stand in for a
+    sample: with the value hidden (no jump to the secant step's end without evaluating) and then the
+    slope too (no secant step from the ray's first sample either), the same image from more evaluations."""
     import drjit as dr
 
     from sdfrender.empty_space import EmptySpaceGrid
@@ -211,13 +214,40 @@ def test_grid_slopes_at_a_rays_first_sample_change_nothing_but_the_cost(shape, m
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
     grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
-    with_slopes = trace_view(sdf, rig, 2, grid)
-    monkeypatch.setattr(EmptySpaceGrid, "falloff", lambda self, points, directions, active=True: dr.zeros(mi.Float, dr.width(points)))
-    without = trace_view(sdf, rig, 2, grid)
-    assert (with_slopes.image.hit == without.image.hit).all()
-    hit = with_slopes.image.hit
-    assert np.abs(with_slopes.image.depth - without.image.depth)[hit].max() < 1e-4
-    assert with_slopes.evaluations < 0.9 * without.evaluations
+    interpolate = EmptySpaceGrid.interpolate
+    with_jumps = trace_view(sdf, rig, 2, grid)
+    monkeypatch.setattr(EmptySpaceGrid, "interpolate", lambda self, points, directions, active=True: (
+        dr.full(mi.Float, -1.0, dr.width(points)), interpolate(self, points, directions, active)[1]))
+    without_jumps = trace_view(sdf, rig, 2, grid)
+    monkeypatch.setattr(EmptySpaceGrid, "interpolate", lambda self, points, directions, active=True: (
+        interpolate(self, points, directions, active)[0], dr.zeros(mi.Float, dr.width(points))))
+    without_slopes = trace_view(sdf, rig, 2, grid)
+    hit = with_jumps.image.hit
+    for other in (without_jumps, without_slopes):
+        assert (other.image.hit == hit).all()
+        assert np.abs(other.image.depth - with_jumps.image.depth)[hit].max() < 1e-4
+    assert with_jumps.evaluations < 0.95 * without_jumps.evaluations
+    assert without_jumps.evaluations < 0.9 * without_slopes.evaluations
+
+
+def test_a_jump_from_a_grid_sample_inside_the_surface_is_bracketed_again(monkeypatch):
+    """A grid whose values exceed the SDF's lets the walk end just inside the surface, where the grid's
+    value still says outside; the bracket from there holds no root, and the tracer refines
+    [last sample, grid sample] instead. Without that, depth is off by millimetres."""
+    import sdfrender.sphere_tracer as sphere_tracer
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    truth = mitsuba_sphere(rig, 2)
+    sdf = AnalyticSphere(RADIUS, CENTRE)
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points) + 0.004)
+    image = trace_view(sdf, rig, 2, grid).image
+    monkeypatch.setattr(sphere_tracer, "_rebracket_below_grid_samples", lambda *arguments: 0)
+    unbracketed = trace_view(sdf, rig, 2, grid).image
+    assert (image.hit == truth.hit).all() and (unbracketed.hit == truth.hit).all()
+    assert np.abs(image.depth - truth.depth)[truth.hit].max() < 1e-4
+    assert np.abs(unbracketed.depth - truth.depth)[truth.hit].max() > 1e-3
 
 
 def test_refinement_brackets_curved_roots_within_its_steps():
