@@ -36,7 +36,8 @@ compacted with ``dr.compress``):
    value (less the grid's measured error) and its slope along the ray. Where
    they promise a secant step the ray jumps to its end without evaluating
    the SDF where the walk left it (14-18% fewer evaluations per frame on
-   the trained DeepSDFs measured, the same hit masks); elsewhere the slope
+   the trained DeepSDFs measured, hit masks within 3 of 65k pixels per
+   frame); elsewhere the slope
    gives the first evaluated sample its secant step (8-11% fewer before the
    jumps; bench/HISTORY.md);
 3. a hit is a sign change: the last two samples bracket the surface. A ray
@@ -310,18 +311,18 @@ def _rebracket_below_grid_samples(sdf_at, t_grid, t_outer, t0, f0, t1, f1, setti
     doubtful = dr.compress(dr.isfinite(t_outer) & (t0 == t_grid) & (dr.abs(f1) > settings.refine_tolerance))
     if dr.width(doubtful) == 0:
         return 0
-    t_inside = dr.gather(mi.Float, t_grid, doubtful)
-    f_inside = sdf_at(doubtful, t_inside)
-    inside = dr.compress(f_inside < 0)
+    t_sample = dr.gather(mi.Float, t_grid, doubtful)
+    f_sample = sdf_at(doubtful, t_sample)
+    inside = dr.compress(f_sample < 0)
     rays = dr.gather(mi.UInt32, doubtful, inside)
     if dr.width(rays) == 0:
         return dr.width(doubtful)
-    b1, c1 = dr.gather(mi.Float, t_inside, inside), dr.gather(mi.Float, f_inside, inside)
-    b0 = dr.gather(mi.Float, t_outer, rays)
-    b0, c0, b1, c1, refinements = refine_brackets(lambda active, t: sdf_at(dr.gather(mi.UInt32, rays, active), t), b0, -c1, b1, c1, settings)
-    for target, value in ((t0, b0), (f0, c0), (t1, b1), (f1, c1)):
+    t_in, f_in = dr.gather(mi.Float, t_sample, inside), dr.gather(mi.Float, f_sample, inside)
+    brackets = refine_brackets(lambda active, t: sdf_at(dr.gather(mi.UInt32, rays, active), t),
+                               dr.gather(mi.Float, t_outer, rays), -f_in, t_in, f_in, settings)
+    for target, value in zip((t0, f0, t1, f1), brackets):
         dr.scatter(target, value, rays)
-    return dr.width(doubtful) + refinements
+    return dr.width(doubtful) + brackets[4]
 
 
 def _anderson_bjorck(f_new, f_replaced):
