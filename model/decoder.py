@@ -28,6 +28,7 @@ import timeit
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
@@ -144,6 +145,7 @@ class _FusedLinearRelu(torch.autograd.Function):
         return output
 
     @staticmethod
+    @once_differentiable  # a second derivative through it raises instead of coming out wrong
     def backward(ctx, grad):
         output, weight = ctx.saved_tensors
         grad = torch.ops.aten.threshold_backward(grad, output, 0)  # through the ReLU

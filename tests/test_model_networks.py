@@ -256,6 +256,19 @@ def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, vari
         assert torch.allclose(fused_gradient, plain_gradient, rtol=1e-4, atol=1e-6)
 
 
+def test_second_derivatives_through_fused_inference_layers_raise(monkeypatch):
+    import model.decoder as decoder
+
+    if decoder._LINEAR_POINTWISE is None:
+        pytest.skip("this torch has no oneDNN fused linear")
+    monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
+    field = ShapeField(build("deepsdf"), 1).for_inference(torch.float32)
+    batch = points(64).requires_grad_(True)
+    gradient, = torch.autograd.grad(field(batch).sum(), batch, create_graph=True)
+    with pytest.raises(RuntimeError, match="differentiate twice"):  # rather than a wrong second derivative
+        gradient.sum().backward()
+
+
 def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
     import model.decoder as decoder
 
