@@ -80,11 +80,7 @@ class TorchEvaluator:
         self.precise_field = field.for_inference(torch.float32)
         self.march_bf16 = march_precision == "bf16"
         self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
-        # the empty-space grid's values: bf16 wherever the CPU computes it natively (grids twice as fast,
-        # 2-3% more marching for the corner bound's allowance for their error; bench/HISTORY.md)
-        from model.field import bf16_units
-
-        self.grid_field = self.march_field if self.march_bf16 or not bf16_units() else field.for_inference(torch.bfloat16)
+        self._field = field
         self.march_is_precise = not self.march_bf16
         self.march_error = largest_march_error(self.precise_field, self.march_field) if self.march_bf16 else 0.0
         self.name = "torch-bf16" if self.march_bf16 else "torch"
@@ -92,6 +88,15 @@ class TorchEvaluator:
 
     def _sdf_with_graph(self, points: torch.Tensor) -> torch.Tensor:
         return self.precise_field.in_chunks(points.T, self.chunk)
+
+    @functools.cached_property
+    def grid_field(self):
+        """The copy the empty-space grid's values come from, made when a grid is first built: bf16 wherever
+        the CPU computes it natively (grids twice as fast, 2-3% more marching for the corner bound's
+        allowance for their error; bench/HISTORY.md)."""
+        from model.field import bf16_units
+
+        return self.march_field if self.march_bf16 or not bf16_units() else self._field.for_inference(torch.bfloat16)
 
     def grid_sdfs(self):
         """The (N, 3) numpy -> (N,) SDF the empty-space grid is built from, and the precise one beside it

@@ -38,6 +38,10 @@ def build(variant: str, shapes: int = 3, **changes) -> AutoDecoder:
     return model
 
 
+NEEDS_FUSED_LINEAR = pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None,
+                                        reason="torch without oneDNN's fused linear")
+
+
 def points(count: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(count, 3, generator=torch.Generator().manual_seed(seed)) * 2 - 1
 
@@ -185,7 +189,7 @@ def test_decoder_with_dropout_matches_the_usual_formulation():
         assert torch.allclose(folded_grad, parameter.grad, atol=1e-5)
 
 
-@pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None, reason="torch without oneDNN's fused linear")
+@NEEDS_FUSED_LINEAR
 def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values(monkeypatch):
     import model.decoder as decoder
 
@@ -202,12 +206,11 @@ def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values
     assert (fused_values - plain_values).abs().max() <= 1e-2  # at most a bf16 rounding step apart
 
 
+@NEEDS_FUSED_LINEAR
 @pytest.mark.parametrize("faster", [True, False])
 def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch, faster):
     import model.decoder as decoder
 
-    if decoder._LINEAR_POINTWISE is None:
-        pytest.skip("this torch has no oneDNN fused linear")
     field = ShapeField(build("pe"), 1).for_inference(torch.float32)
     calls, timed = [], []
     fused = decoder._LINEAR_POINTWISE
@@ -224,12 +227,11 @@ def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch
     assert (values - plain_values).abs().max() <= 1e-6
 
 
+@NEEDS_FUSED_LINEAR
 @pytest.mark.parametrize("variant", ["deepsdf", "pe", "self_pe", "local"])
 def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, variant):
     import model.decoder as decoder
 
-    if decoder._LINEAR_POINTWISE is None:
-        pytest.skip("this torch has no oneDNN fused linear")
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     model = build(variant)
     field = ShapeField(model, 1).for_inference(torch.float32)
@@ -256,11 +258,10 @@ def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, vari
         assert torch.allclose(fused_gradient, plain_gradient, rtol=1e-4, atol=1e-6)
 
 
+@NEEDS_FUSED_LINEAR
 def test_second_derivatives_through_fused_inference_layers_raise(monkeypatch):
     import model.decoder as decoder
 
-    if decoder._LINEAR_POINTWISE is None:
-        pytest.skip("this torch has no oneDNN fused linear")
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     field = ShapeField(build("deepsdf"), 1).for_inference(torch.float32)
     batch = points(64).requires_grad_(True)
@@ -269,11 +270,10 @@ def test_second_derivatives_through_fused_inference_layers_raise(monkeypatch):
         gradient.sum().backward()
 
 
+@NEEDS_FUSED_LINEAR
 def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
     import model.decoder as decoder
 
-    if decoder._LINEAR_POINTWISE is None:
-        pytest.skip("this torch has no oneDNN fused linear")
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     calls = []
     monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", lambda *args: calls.append(1))
@@ -284,11 +284,10 @@ def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
     assert not calls and values.dtype == torch.bfloat16  # fitting in bf16 stays bf16 (model.fitting)
 
 
+@NEEDS_FUSED_LINEAR
 def test_the_fused_layer_choice_is_timed_once_per_shape():
     import model.decoder as decoder
 
-    if decoder._LINEAR_POINTWISE is None:
-        pytest.skip("this torch has no oneDNN fused linear")
     decoder._fused_is_faster.cache_clear()
     choice = decoder._fused_is_faster(torch.float32, (64, 64))
     assert isinstance(choice, bool) and decoder._fused_is_faster(torch.float32, (64, 64)) is choice
