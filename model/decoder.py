@@ -97,13 +97,21 @@ _LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torc
 def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu_dropout: ReluDropout,
                          timed_as: tuple[int, int] | None = None) -> bool:
     """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no weight needs a gradient,
-    no dropout, one bias for all points) in bf16, where it made SDF calls 1.17-1.27x faster with the
-    same values, or in fp32 where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD
+    no dropout, one bias for all points) in bf16 where the CPU computes it natively, where it made SDF
+    calls 1.17-1.27x faster with the same values (elsewhere oneDNN has no such call: bf16 takes the
+    plain path), or in fp32 where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD
     EPYC (values within 2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
     return (_LINEAR_POINTWISE is not None and inputs.device.type == "cpu" and inputs.dtype == weight.dtype
             and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and weight.requires_grad)
             and not torch.is_autocast_enabled("cpu") and bias.shape[:-1].numel() == 1
-            and (inputs.dtype == torch.bfloat16 or _fused_is_faster(inputs.dtype, timed_as or tuple(weight.shape))))
+            and (_native_bf16() if inputs.dtype == torch.bfloat16 else _fused_is_faster(inputs.dtype, timed_as or tuple(weight.shape))))
+
+
+@functools.cache
+def _native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX), as oneDNN's fused bf16 call needs:
+    on an AVX2-only CPU it fails to build ("could not create a primitive descriptor")."""
+    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
 
 
 def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:

@@ -46,10 +46,11 @@ def neural_about(rig, evaluator) -> dict:
 
 def render_views(rig, field=None, gt_mesh=None, evaluator="torch") -> tuple[RenderSet | None, RenderSet | None]:
     """The neural and GT render sets of one shape over ``rig``; with both, the neural views' derived
-    metrics are their image metrics against GT."""
+    metrics are their image metrics against GT. Rendered to be the same on every CPU (``portable``), so
+    references made on one compare with renders on another."""
     from .render import ShapeRenderer
 
-    renderer = ShapeRenderer(rig, field, gt_mesh, evaluator)
+    renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, portable=True)
     views = [renderer.view(frame) for frame in range(rig.frames)]
     about = neural_about(rig, evaluator)
     neural = gt = None

@@ -60,9 +60,10 @@ class ShapeRenderer:
     """Renders one shape's neural field and/or GT mesh through the cameras of a rig."""
 
     def __init__(self, rig: Rig, field=None, gt_mesh: Path | None = None, evaluator="torch",
-                 smooth_gt: bool = False):
+                 smooth_gt: bool = False, portable: bool = False):
         """``evaluator``: a name of :data:`~sdfrender.sdf_evaluators.EVALUATORS` for ``field``, or an
-        evaluator object (e.g. :class:`~sdfrender.sdf_evaluators.AnalyticSphere`) in place of a field."""
+        evaluator object (e.g. :class:`~sdfrender.sdf_evaluators.AnalyticSphere`) in place of a field;
+        ``portable``: the same images on every CPU (:func:`~sdfrender.sdf_evaluators.make_evaluator`)."""
         from .mesh_render import mesh_scene
         from .sdf_evaluators import make_evaluator, prepare_for_tracing
 
@@ -70,7 +71,7 @@ class ShapeRenderer:
             raise RenderError("nothing to render: give a field, a mesh or both")
         self.rig = rig
         if isinstance(evaluator, str):
-            self.evaluator = make_evaluator(evaluator, field) if field is not None else None
+            self.evaluator = make_evaluator(evaluator, field, portable) if field is not None else None
         else:  # an evaluator object, e.g. an analytic SDF
             self.evaluator = evaluator
         self.gt_shape = mesh_scene(gt_mesh, smooth_normals=smooth_gt) if gt_mesh is not None else None

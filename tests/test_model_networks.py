@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from model.decoder import _native_bf16
 from model.encoding import PositionalEncoding
 from model.field import BF16_BATCH_MULTIPLE, ShapeField
 from model.network import AutoDecoder
@@ -190,6 +191,7 @@ def test_decoder_with_dropout_matches_the_usual_formulation():
 
 
 @NEEDS_FUSED_LINEAR
+@pytest.mark.skipif(not _native_bf16(), reason="no native bf16 on this CPU: oneDNN has no fused bf16 call here")
 def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values(monkeypatch):
     import model.decoder as decoder
 
@@ -204,6 +206,27 @@ def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values
         plain_values = field(batch).float()
     assert len(calls) == 4  # every hidden layer, the two that read the input (and a per-shape bias) too
     assert (fused_values - plain_values).abs().max() <= 1e-2  # at most a bf16 rounding step apart
+
+
+def test_bf16_inference_takes_the_plain_matmul_where_the_cpu_lacks_native_bf16(monkeypatch):
+    """On an AVX2-only CPU oneDNN cannot build its fused bf16 call (it raises); bf16 inference there takes
+    the plain matmul and ReLU, with the values of fp32 up to bf16 rounding."""
+    import model.decoder as decoder
+
+    fused = decoder._LINEAR_POINTWISE
+
+    def as_without_native_bf16(inputs, *args):
+        if inputs.dtype == torch.bfloat16:
+            raise RuntimeError("could not create a primitive descriptor for the inner product forward propagation primitive")
+        return fused(inputs, *args)
+
+    model, batch = build("pe"), points(512)
+    with torch.no_grad():
+        reference = ShapeField(model, 1).for_inference(torch.float32)(batch)
+        monkeypatch.setattr(decoder, "_native_bf16", lambda: False)
+        monkeypatch.setattr(decoder, "_LINEAR_POINTWISE", as_without_native_bf16 if fused else None)
+        values = ShapeField(model, 1).for_inference(torch.bfloat16)(batch).float()
+    assert (values - reference).abs().max() < 0.05
 
 
 @NEEDS_FUSED_LINEAR

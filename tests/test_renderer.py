@@ -128,9 +128,9 @@ def test_a_grid_of_approximate_values_allows_for_their_measured_error():
 
 def test_the_torch_evaluator_builds_its_grid_in_bf16_only_where_the_cpu_computes_it(monkeypatch):
     """Where bf16 is native the grid's values come from the bf16 copy, measured against fp32; elsewhere
-    from the fp32 field itself, with nothing to allow for."""
+    from the fp32 field itself, with nothing to allow for; always from fp32 for portable renders."""
     import model.field
-    from sdfrender.sdf_evaluators import TorchEvaluator
+    from sdfrender.sdf_evaluators import TorchEvaluator, make_evaluator
 
     field = random_field(resolve_spec("deepsdf-cpu").network)
     for units, bf16 in ((["AVX-512 BF16"], True), ([], False)):
@@ -140,6 +140,8 @@ def test_the_torch_evaluator_builds_its_grid_in_bf16_only_where_the_cpu_computes
         assert (evaluator.grid_field.dtype == torch.bfloat16) == bf16 and (precise is not None) == bf16
         points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
         assert np.abs(sdf(points) - evaluator.precise_field.evaluate(points)).max() < (0.05 if bf16 else 1e-6)
+        portable = make_evaluator("torch", field, portable=True)
+        assert portable.grid_field is portable.precise_field and portable.grid_sdfs()[1] is None
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus"])

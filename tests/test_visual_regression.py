@@ -35,7 +35,7 @@ from sdfrender.shipped_default import SHIPPED_EXPERIMENT
 REFERENCES = Path(__file__).parent / "references"
 PE_MODEL = REFERENCES / "pe_model"
 DIFFS = Path(__file__).parent / "artifacts" / "regression"
-TOLERANCE = Tolerance()  # repeated runs and 1 or 2 threads give identical images here (measured: every measure 0)
+TOLERANCE = Tolerance()  # repeated runs and 1 or 2 threads give identical images on one CPU (every measure 0)
 RIG = load_rig("regression")
 COOPVEC_RIG = dataclasses.replace(RIG, frames=2)  # the Dr.Jit-native evaluator is slow on the CPU: two views
 
