@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ from .checkpoint import (
     CheckpointError, check_same_network, checkpoint_path, log_path, read_checkpoint, save_checkpoint, spec_path,
     write_spec,
 )
+from .field import bf16_units
 from .network import AutoDecoder
 from .samples import ShapeSamples, epoch_order, seed_for
 from .spec import ExperimentSpec
@@ -97,6 +99,9 @@ def _start_processes(device: str) -> Process:
 def _train(spec, samples, experiment, options, process) -> dict:
     training = spec.training
     device = resolve_device(options.device, process)
+    if options.precision == "bf16" and device.type == "cpu" and not bf16_units() and process.writes:
+        warnings.warn("this CPU computes no bf16 natively (no AVX-512 BF16 or AMX): bf16 autocast is emulated here "
+                      "and far slower than fp32; train with --precision fp32", stacklevel=2)
     torch.manual_seed(training.seed)
     model = AutoDecoder.build(spec.network, training, len(samples)).to(device)
     optimizer = torch.optim.Adam([

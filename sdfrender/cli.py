@@ -59,9 +59,8 @@ def train_command(args: argparse.Namespace) -> int:
     from .reconstruct import record_dataset
 
     summary = train(resolve_spec(args.spec), samples, args.out, options)
-    if os.environ.get("RANK", "0") == "0":
+    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 records and reports
         record_dataset(args.out, args.data, args.split)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
         print(f"trained {len(shape_ids)} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; experiment in {args.out}")
     return EXIT_OK
 

@@ -22,7 +22,12 @@ from .rigs import SCENES
 from .shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
 
 DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
-TRAIN_ARGUMENTS = ["--precision", "bf16"]  # with --spec scenes/default/default.json --data OUT/data
+def train_arguments() -> list[str]:
+    """Those of the command that made the shipped model (with --spec scenes/default/default.json --data
+    OUT/data): bf16, in fp32 on a CPU that computes no bf16 natively (emulated bf16 is far slower)."""
+    from model.field import default_precision
+
+    return ["--precision", default_precision()]
 
 
 def demo_meshes(folder: Path) -> list[Path]:
@@ -69,7 +74,7 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
         quiet = [] if progress else ["--quiet"]
         resume = ["--resume"] if (experiment / "checkpoints" / "latest.pt").is_file() else []
         main(["train", "--spec", str(DEFAULT_SPEC), "--data", str(data), "--out", str(experiment),
-              *TRAIN_ARGUMENTS, *resume, *quiet])
+              *train_arguments(), *resume, *quiet])
     else:
         shipped_experiment()
         install_shipped(experiment)

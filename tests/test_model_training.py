@@ -105,6 +105,19 @@ def test_bf16_autocast_trains(four_shapes, tmp_path):
     assert np.isfinite(summary["loss"]) and summary["loss"] < first
 
 
+@pytest.mark.parametrize("units", [[], ["AVX-512 BF16"]])
+def test_bf16_training_warns_where_the_cpu_computes_no_bf16_natively(four_shapes, tmp_path, monkeypatch, units):
+    import warnings
+
+    import model.training
+
+    monkeypatch.setattr(model.training, "bf16_units", lambda: units)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(spec(training={"epochs": 1}), four_shapes[0], tmp_path, quiet(precision="bf16"))
+    assert any("no bf16 natively" in str(warning.message) for warning in caught) == (not units)
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(four_shapes, tmp_path):
     samples, _ = four_shapes
     experiment = spec()
