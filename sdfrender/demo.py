@@ -22,6 +22,8 @@ from .rigs import SCENES
 from .shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
 
 DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
+
+
 def train_arguments() -> list[str]:
     """Those of the command that made the shipped model (with --spec scenes/default/default.json --data
     OUT/data): bf16, in fp32 on a CPU that computes no bf16 natively (emulated bf16 is far slower)."""
