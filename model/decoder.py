@@ -107,11 +107,18 @@ def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch
             and (_native_bf16() if inputs.dtype == torch.bfloat16 else _fused_is_faster(inputs.dtype, timed_as or tuple(weight.shape))))
 
 
+def bf16_units() -> list[str]:
+    """The CPU's units that compute bf16 natively, as torch sees them: "AVX-512 BF16", "AMX"."""
+    return [name for name, present in (("AVX-512 BF16", torch.cpu._is_avx512_bf16_supported()),
+                                        ("AMX", torch.cpu._is_amx_tile_supported())) if present]
+
+
 @functools.cache
 def _native_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX), as oneDNN's fused bf16 call needs:
-    on an AVX2-only CPU it fails to build ("could not create a primitive descriptor")."""
-    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    """Whether this CPU computes bf16 natively, as oneDNN's fused bf16 call needs: on an AVX2-only CPU it
+    fails to build ("could not create a primitive descriptor"). Asked once (layers ask per call), of this
+    module's own ``bf16_units``, which a test's stand-in for ``model.field.bf16_units`` leaves alone."""
+    return bool(bf16_units())
 
 
 def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Tensor:

@@ -15,18 +15,13 @@ import torch
 from torch.nn.utils import parametrize
 
 from .active_units import ActiveUnitDecoder
+from .decoder import bf16_units  # what callers of a field ask (and tests replace) to choose precisions
 from .network import AutoDecoder, SDFNetwork
 
 
 BF16_BATCH_MULTIPLE = 256  # bf16 batches are padded to a multiple of this many points: oneDNN builds
 # its AMX kernels for each new batch size (about 17 ms for the 8 x 512 network, measured), and a
 # sphere tracer's ray counts change every step; fp32 pays no such cost, so it is not padded
-
-
-def bf16_units() -> list[str]:
-    """The CPU's units that compute bf16 natively, as torch sees them: "AVX-512 BF16", "AMX"."""
-    return [name for name, present in (("AVX-512 BF16", torch.cpu._is_avx512_bf16_supported()),
-                                        ("AMX", torch.cpu._is_amx_tile_supported())) if present]
 
 
 def default_precision() -> str:

@@ -80,10 +80,9 @@ class TorchEvaluator:
     # worker only takes a core from torch's threads (frames 1.2-1.5x slower with two, measured)
     drjit_threads = 1
 
-    def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096, grid_precision: str | None = None):
-        """``grid_precision``: "fp32" or "bf16" for the copy the empty-space grid is built from (``grid_field``);
-        None chooses for this CPU."""
-        self.chunk, self.grid_precision = chunk, grid_precision
+    def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096, portable: bool = False):
+        """``portable``: the empty-space grid from the fp32 field on every CPU (``grid_field``)."""
+        self.chunk, self.portable = chunk, portable
         self.precise_field = field.for_inference(torch.float32)
         self.march_bf16 = march_precision == "bf16"
         self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
@@ -99,16 +98,15 @@ class TorchEvaluator:
     @functools.cached_property
     def grid_field(self):
         """The copy the empty-space grid's values come from, made when a grid is first built: the bf16
-        marching copy, else as ``grid_precision`` says, by default bf16 wherever the CPU computes it
-        natively (grids twice as fast, 2-3% more marching for the corner bound's allowance for their
-        error; bench/HISTORY.md). The grid steers the walk, so grazing rays' images depend on it: renders
-        meant to match on every CPU (visual regression) build it in fp32."""
+        marching copy, else bf16 wherever the CPU computes it natively (grids twice as fast, 2-3% more
+        marching for the corner bound's allowance for their error; bench/HISTORY.md), unless
+        ``portable``. The grid steers the walk, so grazing rays' images depend on it: renders meant to
+        match on every CPU (visual regression) build it in fp32."""
         from model.field import bf16_units
 
         if self.march_bf16:
             return self.march_field
-        bf16 = bool(bf16_units()) if self.grid_precision is None else self.grid_precision == "bf16"
-        return self._field.for_inference(torch.bfloat16) if bf16 else self.precise_field
+        return self.precise_field if self.portable or not bf16_units() else self._field.for_inference(torch.bfloat16)
 
     def grid_sdfs(self):
         """The (N, 3) numpy -> (N,) SDF the empty-space grid is built from, and the precise one beside it
@@ -186,7 +184,7 @@ def make_evaluator(name: str, field, portable: bool = False):
     if name == "coopvec":
         return CoopVecEvaluator(field)
     if name == "torch":
-        return TorchEvaluator(field, grid_precision="fp32" if portable else None)
+        return TorchEvaluator(field, portable=portable)
     if name == "torch-bf16":
         return TorchEvaluator(field, march_precision="bf16")
     raise ValueError(f"unknown evaluator {name!r} (choose from {', '.join(EVALUATORS)})")

@@ -96,7 +96,7 @@ def test_narrowing_the_torch_evaluator_to_its_grid_changes_no_image(spot, render
     renderer = ShapeRenderer(rig, spot, evaluator="torch")
     decoder = renderer.evaluator.precise_field.model.network.decoder
     assert isinstance(decoder, ActiveUnitDecoder)
-    assert sum(kept for kept in decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
+    assert sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
     renderer.evaluator = make_evaluator("torch", spot)  # the whole field, the same grid
     for narrowed, frame in zip(renders["torch"], FRAMES):
         whole = renderer.view(frame).neural
