@@ -10,7 +10,7 @@ first training shape, over --frames views of the turntable rig, in one run:
   FRAMES_PER_TRACE frames per trace (mean ms per frame; the two alternate,
   twice, and the gain is against the mean of single frames); the grid's one-off
   cost per shape (for the torch evaluators with narrowing their precise field to
-  the hidden units active near the surface, model.active_units) is printed apart
+  the hidden units active near the surface, octant by octant, model.regional_field) is printed apart
   and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Also the largest bf16-vs-fp32 SDF difference near the surface (what the
@@ -36,6 +36,7 @@ import mitsuba as mi  # noqa: E402
 from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
+from model.regional_field import RegionalField  # noqa: E402
 from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
@@ -145,11 +146,13 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
-        decoder = getattr(getattr(evaluator, "precise_field", None), "model", None)
-        decoder = decoder.network.decoder if decoder is not None else None
-        if hasattr(decoder, "kept_units"):
-            widths = [len(bias) for _, bias in decoder.hidden_weights]
-            print(f"    (its time includes narrowing the precise field to the units active near the surface: kept {decoder.kept_units} of {widths})")
+        narrowed = getattr(evaluator, "precise_field", None)
+        if isinstance(narrowed, RegionalField):
+            decoders = [field.model.network.decoder for field in narrowed.by_cell]
+            widths = [len(bias) for _, bias in decoders[0].hidden_weights]
+            per_cell = np.mean([decoder.kept_units for decoder in decoders], axis=0).round().astype(int).tolist()
+            print(f"    (its time includes narrowing the precise field to the units active near the surface: kept "
+                  f"{narrowed.whole_shape.model.network.decoder.kept_units} of {widths}; per octant, on average {per_cell})")
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)

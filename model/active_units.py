@@ -8,8 +8,9 @@ grid), and a fresh point there activated one with a probability of 1e-4
 (bench/HISTORY.md). Their outputs are zeros, so the next layer's matmul can
 leave their columns out.
 
-:class:`ActiveUnitDecoder` finds those units at sample points and orders
-each layer's units active first. Every layer's matmul then reads only the
+:func:`active_units` finds those units at sample points (per region of
+space too: :mod:`model.regional_field`), and :class:`ActiveUnitDecoder`
+orders each layer's units active first. Every layer's matmul then reads only the
 previous layer's kept units (the active ones, rounded up to a multiple of
 ``KEPT_MULTIPLE``). A layer's left-out units are still computed, but only
 to be checked: a point where one is non-zero is evaluated again by the
@@ -38,16 +39,33 @@ SEPARATE_FROM = 1024  # batches of this many points or more compute the left-out
 BATCH_MULTIPLE = 256  # ... and are padded to a multiple of this: oneDNN builds kernels for each new batch size
 
 
+def active_units(decoder: DeepSDFDecoder, sample_inputs: list[torch.Tensor], regions: torch.Tensor | None = None,
+                 count: int = 1) -> list[torch.Tensor]:
+    """Per hidden layer of an inference ``decoder``, a (count, width) bool: the units active (ReLU input
+    above zero) at some sample point of each region. ``sample_inputs``: the input's parts at the sample
+    points (P of them); ``regions``: each one's region, in [0, count) (all in region 0 where None)."""
+    _check_inference_copy(decoder)
+    regions = torch.zeros(max(part.shape[-2] for part in sample_inputs), dtype=torch.long) if regions is None else regions
+    layers = []
+    with torch.no_grad():
+        for x in decoder.hidden(sample_inputs):
+            active = (x > 0).flatten(0, -2).to(torch.int32)
+            layers.append(torch.zeros(count, active.shape[1], dtype=torch.int32).index_add_(0, regions, active) > 0)
+    return layers
+
+
+def _check_inference_copy(decoder: DeepSDFDecoder) -> None:
+    if decoder.training or decoder.relu_dropout.output_scale != 1.0:
+        raise ValueError("narrowing needs an inference copy of the decoder (eval mode, no dropout)")
+
+
 class ActiveUnitDecoder(nn.Module):
-    def __init__(self, decoder: DeepSDFDecoder, sample_inputs: list[torch.Tensor]):
-        """``decoder``: an inference copy (no dropout); ``sample_inputs``: its input's parts at the points
-        where it will be evaluated (or near them)."""
+    def __init__(self, decoder: DeepSDFDecoder, active: list[torch.Tensor]):
+        """``decoder``: an inference copy (no dropout); ``active``: per hidden layer, a (width,) bool of
+        the units to keep (:func:`active_units` at the points where it will be evaluated, or near them)."""
         super().__init__()
-        if decoder.training or decoder.relu_dropout.output_scale != 1.0:
-            raise ValueError("ActiveUnitDecoder needs an inference copy of the decoder (eval mode, no dropout)")
+        _check_inference_copy(decoder)
         self.decoder = decoder  # the whole decoder, for the points where a left-out unit is active
-        with torch.no_grad():
-            active = [(x > 0).flatten(0, -2).any(0) for x in decoder.hidden(sample_inputs)]
         self.kept_units = [min(len(units), max(KEPT_MULTIPLE, -(-int(units.sum()) // KEPT_MULTIPLE) * KEPT_MULTIPLE))
                            for units in active]
         orders = [torch.argsort((~units).to(torch.int8), stable=True) for units in active]  # active first

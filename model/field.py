@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.nn.utils import parametrize
 
-from .active_units import ActiveUnitDecoder
+from .active_units import ActiveUnitDecoder, active_units
 from .decoder import bf16_units  # what callers of a field ask (and tests replace) to choose precisions
 from .network import AutoDecoder, SDFNetwork
 
@@ -44,23 +44,31 @@ class ShapeField:
         index = torch.tensor([self.shape_index], device=points.device)
         return self.model(points[None].to(torch.promote_types(self.dtype, torch.float32)), index)[0]
 
-    def for_inference(self, dtype: torch.dtype = torch.float32, active_at: np.ndarray | None = None) -> "ShapeField":
+    def for_inference(self, dtype: torch.dtype = torch.float32, active: list[torch.Tensor] | None = None) -> "ShapeField":
         """A copy for fast repeated evaluation: the same function, built without weight norm
         (its weights folded in) and without dropout, no parameter gradients, parameters in
         ``dtype`` (bf16 avoids autocast's per-call weight casts). Gradients with respect to
-        the points still flow. With ``active_at`` ((M, 3) points near where it will be
-        evaluated), the decoder leaves out the hidden units inactive at all of them
-        (:mod:`model.active_units`): the same values up to rounding, faster near those points."""
+        the points still flow. With ``active`` (per hidden layer, a (width,) bool of the units
+        to keep: :meth:`units_active_at` points near where it will be evaluated), the decoder
+        leaves out the others (:mod:`model.active_units`): the same values up to rounding,
+        faster near those points."""
         network = SDFNetwork(dataclasses.replace(self.spec, weight_norm=False, dropout=0.0))
         network.load_state_dict(_folded_state(self.model.network))
         model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False).to(dtype)
-        if active_at is not None:
-            points = torch.as_tensor(active_at, dtype=torch.promote_types(dtype, torch.float32))[None]
-            with torch.no_grad():
-                features = network.encoding(points)
-                inputs = network.decoder_inputs(model.codes(torch.tensor([self.shape_index]), features), features)
-                network.decoder = ActiveUnitDecoder(network.decoder, inputs)
+        if active is not None:
+            network.decoder = ActiveUnitDecoder(network.decoder, active)
         return ShapeField(model, self.shape_index)
+
+    def units_active_at(self, points: np.ndarray, regions: torch.Tensor | None = None, count: int = 1) -> list[torch.Tensor]:
+        """Per hidden layer, a (count, width) bool: the units of the fp32 decoder active at some of
+        these (M, 3) points in each region (``regions``: each point's, in [0, count); all in one where
+        None). :func:`model.active_units.active_units`."""
+        inference = self.for_inference(torch.float32)
+        network = inference.model.network
+        with torch.no_grad():
+            features = network.encoding(torch.as_tensor(points, dtype=torch.float32)[None])
+            inputs = network.decoder_inputs(inference.model.codes(torch.tensor([self.shape_index]), features), features)
+        return active_units(network.decoder, inputs, regions, count)
 
     def in_chunks(self, points: torch.Tensor, chunk: int) -> torch.Tensor:
         """``self(points)`` as float32, evaluated ``chunk`` points at a time; in bf16 each chunk is

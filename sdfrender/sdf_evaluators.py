@@ -12,8 +12,8 @@ hits and computes normals with ``precise=True``.
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
   Once the empty-space grid is built (:func:`prepare_for_tracing`), its
   precise field leaves out the hidden units inactive in the grid's blocks
-  that may hold surface (:mod:`model.active_units`; the same values up to
-  rounding).
+  that may hold surface, octant by octant (:mod:`model.regional_field`; the
+  same values up to rounding).
 - ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX where the CPU has it),
   with fp32 refinement and normals; it measures its largest bf16 error near
   the surface (``march_error``), which widens the tracer's precise band if need be.
@@ -115,11 +115,13 @@ class TorchEvaluator:
         return functools.partial(self.grid_field.evaluate, chunk=self.chunk), precise
 
     def narrow_to(self, points: np.ndarray) -> None:
-        """Evaluate precisely (and march, in fp32) through a copy of the field that leaves out the hidden
-        units inactive at all of these (M, 3) points (:mod:`model.active_units`): the same values up to
-        rounding; near them on the paper-size DeepSDF, 1.04-1.14x faster forward (from 512 points up),
-        1.35x with the backward pass (bench/HISTORY.md)."""
-        narrowed = self._field.for_inference(torch.float32, active_at=points)
+        """Evaluate precisely (and march, in fp32) through copies of the field that leave out the hidden
+        units inactive at these (M, 3) points, one per octant (:mod:`model.regional_field`): the same
+        values up to rounding; near them, 4-frame traces 1.14-1.15x faster with one copy for the whole
+        shape, 1.1-1.2x faster again with one per octant (bench/HISTORY.md)."""
+        from model.regional_field import RegionalField
+
+        narrowed = RegionalField(self._field, points)
         if self.march_field is self.precise_field:
             self.march_field = narrowed
         self.precise_field = narrowed

@@ -19,7 +19,8 @@ def fields(variant: str) -> tuple[ShapeField, ShapeField]:
     """The whole inference copy of a variant (128 wide, so that each layer has units to leave out), and
     the copy narrowed to the units active in the small ball."""
     field = ShapeField(build(variant, hidden=(128,) * 4), 1)
-    return field.for_inference(torch.float32), field.for_inference(torch.float32, active_at=near_centre(2048, seed=0).numpy())
+    active = [layer[0] for layer in field.units_active_at(near_centre(2048, seed=0).numpy())]
+    return field.for_inference(torch.float32), field.for_inference(torch.float32, active=active)
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
@@ -78,11 +79,13 @@ def test_a_narrowed_points_value_does_not_depend_on_its_batch():
 
 
 def test_only_an_inference_copy_can_be_narrowed():
-    from model.active_units import ActiveUnitDecoder
+    from model.active_units import ActiveUnitDecoder, active_units
 
-    model = build("deepsdf", dropout=0.2)
+    decoder = build("deepsdf", dropout=0.2).network.decoder.train()
     with pytest.raises(ValueError, match="inference copy"):
-        ActiveUnitDecoder(model.network.decoder.train(), [torch.zeros(1, 1, 32), torch.zeros(1, 4, 3)])
+        active_units(decoder, [torch.zeros(1, 1, 32), torch.zeros(1, 4, 3)])
+    with pytest.raises(ValueError, match="inference copy"):
+        ActiveUnitDecoder(decoder, [torch.ones(128, dtype=torch.bool)] * 4)
 
 
 def test_narrowed_layers_follow_their_whole_layers_timed_choice_of_the_fused_call():

@@ -87,16 +87,18 @@ def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot
 
 def test_narrowing_the_torch_evaluator_to_its_grid_changes_no_image(spot, renders):
     """The renderer narrows the torch evaluator's precise field to the hidden units active in the grid's
-    surface blocks (model.active_units); traced with the whole field on the same grid, the images agree
-    up to the rounding that moves where refinement stops."""
-    from model.active_units import ActiveUnitDecoder
+    surface blocks, octant by octant (model.regional_field); traced with the whole field on the same
+    grid, the images agree up to the rounding that moves where refinement stops."""
+    from model.regional_field import RegionalField
     from sdfrender.sdf_evaluators import make_evaluator
 
     rig = load_rig("turntable")
     renderer = ShapeRenderer(rig, spot, evaluator="torch")
-    decoder = renderer.evaluator.precise_field.model.network.decoder
-    assert isinstance(decoder, ActiveUnitDecoder)
-    assert sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
+    narrowed = renderer.evaluator.precise_field
+    assert isinstance(narrowed, RegionalField)
+    for field in (narrowed.whole_shape, *narrowed.by_cell):
+        decoder = field.model.network.decoder
+        assert sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
     renderer.evaluator = make_evaluator("torch", spot)  # the whole field, the same grid
     for narrowed, frame in zip(renders["torch"], FRAMES):
         whole = renderer.view(frame).neural
