@@ -41,15 +41,20 @@ def test_a_narrowed_field_has_the_values_and_gradients_of_the_whole_one(monkeypa
         narrowed.in_chunks(near_centre(1500, seed=1), 4096)
     assert sum(missed) < 0.05 * 1500
     for points in (near_centre(1500, seed=1), torch.rand(1500, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1):
-        values = []
-        for field in (whole, narrowed):
-            batch = points.clone().requires_grad_(True)
-            sdf = field.in_chunks(batch, 4096)
-            sdf.square().sum().backward()
-            values.append((sdf.detach(), batch.grad))
-        (sdf_whole, grad_whole), (sdf_narrowed, grad_narrowed) = values
-        assert torch.allclose(sdf_narrowed, sdf_whole, atol=1e-6)
-        assert torch.allclose(grad_narrowed, grad_whole, rtol=1e-4, atol=1e-6)
+        assert_same_values_and_gradients(whole, narrowed, points)
+
+
+def assert_same_values_and_gradients(whole, narrowed, points: torch.Tensor) -> None:
+    """``narrowed``'s SDF and its gradient at ``points`` are ``whole``'s up to rounding."""
+    values = []
+    for field in (whole, narrowed):
+        batch = points.clone().requires_grad_(True)
+        sdf = field.in_chunks(batch, 4096)
+        sdf.square().sum().backward()
+        values.append((sdf.detach(), batch.grad))
+    (sdf_whole, grad_whole), (sdf_narrowed, grad_narrowed) = values
+    assert torch.allclose(sdf_narrowed, sdf_whole, atol=1e-6)
+    assert torch.allclose(grad_narrowed, grad_whole, rtol=1e-4, atol=1e-6)
 
 
 def test_points_that_need_a_left_out_unit_are_evaluated_by_the_whole_decoder(monkeypatch):

@@ -7,6 +7,7 @@ import torch
 
 from model.field import ShapeField
 from model.regional_field import ROUTED_FROM, RegionalField, cell_of
+from tests.test_active_units import assert_same_values_and_gradients
 from tests.test_model_networks import VARIANTS, build
 
 
@@ -34,15 +35,7 @@ def test_a_regional_field_has_the_values_and_gradients_of_the_whole_one(variant)
     whole, narrowed = regional(variant)
     far = torch.rand(ROUTED_FROM, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
     for points in (in_ball(ROUTED_FROM + 100, seed=1), in_ball(500, seed=1), far):
-        values = []
-        for field in (whole, narrowed):
-            batch = points.clone().requires_grad_(True)
-            sdf = field.in_chunks(batch, 4096)
-            sdf.square().sum().backward()
-            values.append((sdf.detach(), batch.grad))
-        (sdf_whole, grad_whole), (sdf_narrowed, grad_narrowed) = values
-        assert torch.allclose(sdf_narrowed, sdf_whole, atol=1e-6)
-        assert torch.allclose(grad_narrowed, grad_whole, rtol=1e-4, atol=1e-6)
+        assert_same_values_and_gradients(whole, narrowed, points)
 
 
 def test_each_octant_keeps_fewer_units_and_evaluates_its_own_points(monkeypatch):
