@@ -148,11 +148,11 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
         narrowed = getattr(evaluator, "precise_field", None)
         if isinstance(narrowed, RegionalField):
-            decoders = [field.model.network.decoder for field in narrowed.by_cell]
-            widths = [len(bias) for _, bias in decoders[0].hidden_weights]
-            per_cell = np.mean([decoder.kept_units for decoder in decoders], axis=0).round().astype(int).tolist()
+            whole_shape, *own = [field.model.network.decoder.kept_units for field in narrowed.copies]
+            widths = [len(bias) for _, bias in narrowed.whole_shape.model.network.decoder.hidden_weights]
+            per_cell = np.mean(own, axis=0).round().astype(int).tolist() if own else "none"
             print(f"    (its time includes narrowing the precise field to the units active near the surface: kept "
-                  f"{narrowed.whole_shape.model.network.decoder.kept_units} of {widths}; per octant, on average {per_cell})")
+                  f"{whole_shape} of {widths}; {len(own)} octants with their own, on average {per_cell})")
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)

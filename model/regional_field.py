@@ -8,11 +8,16 @@ the empty-space grid's surface blocks, the narrowed matmuls cost 0.74 of the
 whole decoder's with one set of units for the shape, 0.59 with one per
 octant (bench/HISTORY.md). A :class:`RegionalField` sorts a batch's points
 by their cell and evaluates each cell's points through the copy narrowed to
-that cell's units. Every copy checks the units it leaves out (a point that
-needs one goes through the whole decoder), so the values are the whole
-field's up to rounding, wherever a point lies; the cells only decide how
-fast. Batches of fewer than ``ROUTED_FROM`` points, where splitting them
-would leave the matmuls too few rows to be efficient, go through the copy
+that cell's units. A cell whose copy would cost more than ``OWN_COPY_BELOW``
+of the whole-shape copy's matmuls shares that one instead: on the
+paper-size airplane, the four octants that hold most of it keep 0.86-0.90
+of its cost, and with copies of their own 4-frame traces were no faster
+(the other four keep 0.62-0.73; the shipped model's octants 0.73-0.81).
+Every copy checks the units it leaves out (a point that needs one goes
+through the whole decoder), so the values are the whole field's up to
+rounding, wherever a point lies; the cells only decide how fast. Batches of
+fewer than ``ROUTED_FROM`` points, where splitting them would leave the
+matmuls too few rows to be efficient, go through the whole-shape copy,
 narrowed to the units of all the cells together.
 """
 
@@ -25,6 +30,8 @@ from .field import ShapeField
 
 CELLS = 2  # cells per axis: octants
 ROUTED_FROM = 8192  # batches of at least this many points are evaluated cell by cell
+OWN_COPY_BELOW = 0.85  # a cell gets a copy of its own where that copy's matmuls cost at most this much of the
+# whole-shape copy's; elsewhere splitting the batch costs more than it saves (bench/HISTORY.md)
 
 
 def cell_of(points: torch.Tensor, cells: int = CELLS) -> torch.Tensor:
@@ -36,26 +43,41 @@ def cell_of(points: torch.Tensor, cells: int = CELLS) -> torch.Tensor:
 class RegionalField:
     def __init__(self, field: ShapeField, points: np.ndarray, cells: int = CELLS):
         """``field``'s fp32 inference copies narrowed to the units active at these (M, 3) points (near
-        where it will be evaluated): one per cell that holds some of them, and one for all of them."""
+        where it will be evaluated): one for all of them, and one for each cell that holds some of them
+        where that one is narrower enough (``OWN_COPY_BELOW``); the other cells share the first."""
         self.cells = cells
         regions = cell_of(torch.as_tensor(points, dtype=torch.float32), cells)
         active = field.units_active_at(points, regions, cells**3)
         self.whole_shape = field.for_inference(torch.float32, active=[layer.any(0) for layer in active])
         occupied = torch.bincount(regions, minlength=cells**3) > 0
-        self.by_cell = [field.for_inference(torch.float32, active=[layer[cell] for layer in active]) if occupied[cell]
-                        else self.whole_shape for cell in range(cells**3)]
+        self.copies, copy_of_cell = [self.whole_shape], []  # the cells' copies: the whole shape's first
+        for cell in range(cells**3):
+            narrowed = field.for_inference(torch.float32, active=[layer[cell] for layer in active]) if occupied[cell] else None
+            own = narrowed is not None and matmul_cost(narrowed) <= OWN_COPY_BELOW * matmul_cost(self.whole_shape)
+            if own:
+                self.copies.append(narrowed)
+            copy_of_cell.append(len(self.copies) - 1 if own else 0)
+        self.copy_of_cell = torch.tensor(copy_of_cell)
 
     def in_chunks(self, points: torch.Tensor, chunk: int) -> torch.Tensor:
         """SDF (N,) of (N, 3) points, differentiable with respect to them, ``chunk`` points at a time
-        in each cell. A point's value may differ by rounding between batches above and below
+        through each cell's copy. A point's value may differ by rounding between batches above and below
         ``ROUTED_FROM``."""
         if points.shape[0] < ROUTED_FROM:
             return self.whole_shape.in_chunks(points, chunk)
-        cells = cell_of(points, self.cells)
-        order = torch.argsort(cells)
-        counts = torch.bincount(cells, minlength=len(self.by_cell)).tolist()
+        copies = self.copy_of_cell[cell_of(points, self.cells)]
+        order = torch.argsort(copies)
+        counts = torch.bincount(copies, minlength=len(self.copies)).tolist()
         parts = [field.in_chunks(points[rows], chunk)
-                 for field, rows in zip(self.by_cell, order.split(counts)) if len(rows)]
+                 for field, rows in zip(self.copies, order.split(counts)) if len(rows)]
         unsorted = torch.empty_like(order)
         unsorted[order] = torch.arange(len(order))
         return torch.cat(parts)[unsorted]
+
+
+def matmul_cost(field: ShapeField) -> int:
+    """Multiply-adds per point of a narrowed copy's hidden and output matmuls after the first layer (the
+    kept units of each layer times all the units of the next, which checks those it leaves out)."""
+    decoder = field.model.network.decoder
+    widths = [len(bias) for _, bias in decoder.hidden_weights] + [1]
+    return sum(kept * width for kept, width in zip(decoder.kept_units, widths[1:]))

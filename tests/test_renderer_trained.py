@@ -96,7 +96,8 @@ def test_narrowing_the_torch_evaluator_to_its_grid_changes_no_image(spot, render
     renderer = ShapeRenderer(rig, spot, evaluator="torch")
     narrowed = renderer.evaluator.precise_field
     assert isinstance(narrowed, RegionalField)
-    for field in (narrowed.whole_shape, *narrowed.by_cell):
+    assert len(narrowed.copies) > 1  # the whole shape's and some octants' own
+    for field in narrowed.copies:
         decoder = field.model.network.decoder
         assert sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
     renderer.evaluator = make_evaluator("torch", spot)  # the whole field, the same grid
