@@ -63,7 +63,7 @@ class RegionalField:
         """SDF (N,) of (N, 3) points, differentiable with respect to them, ``chunk`` points at a time
         through each cell's copy. A point's value may differ by rounding between batches above and below
         ``ROUTED_FROM``."""
-        if points.shape[0] < ROUTED_FROM:
+        if points.shape[0] < ROUTED_FROM or len(self.copies) == 1:
             return self.whole_shape.in_chunks(points, chunk)
         copies = self.copy_of_cell[cell_of(points, self.cells)]
         order = torch.argsort(copies)
