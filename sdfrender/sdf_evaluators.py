@@ -116,9 +116,10 @@ class TorchEvaluator:
 
     def narrow_to(self, points: np.ndarray) -> None:
         """Evaluate precisely (and march, in fp32) through copies of the field that leave out the hidden
-        units inactive at these (M, 3) points, one per octant (:mod:`model.regional_field`): the same
-        values up to rounding; near them, 4-frame traces 1.14-1.15x faster with one copy for the whole
-        shape, 1.1-1.2x faster again with one per octant (bench/HISTORY.md)."""
+        units inactive at these (M, 3) points: one for the whole shape, and one per octant where that is
+        narrower enough (:mod:`model.regional_field`); the same values up to rounding. 4-frame traces
+        1.14-1.15x faster with the whole shape's copy alone, and with the octants' 1.10-1.13x again on the
+        shipped model, 1.02x on the paper-size airplane (bench/HISTORY.md)."""
         from model.regional_field import RegionalField
 
         narrowed = RegionalField(self._field, points)
