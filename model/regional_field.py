@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .active_units import matmul_cost
 from .field import ShapeField
 
 CELLS = 2  # cells per axis: octants
@@ -48,14 +49,15 @@ class RegionalField:
         self.cells = cells
         regions = cell_of(torch.as_tensor(points, dtype=torch.float32), cells)
         active = field.units_active_at(points, regions, cells**3)
-        self.whole_shape = field.for_inference(torch.float32, active=[layer.any(0) for layer in active])
+        whole_shape = [layer.any(0) for layer in active]
+        self.whole_shape = field.for_inference(torch.float32, active=whole_shape)
         occupied = torch.bincount(regions, minlength=cells**3) > 0
         self.copies, copy_of_cell = [self.whole_shape], []  # the cells' copies: the whole shape's first
         for cell in range(cells**3):
-            narrowed = field.for_inference(torch.float32, active=[layer[cell] for layer in active]) if occupied[cell] else None
-            own = narrowed is not None and matmul_cost(narrowed) <= OWN_COPY_BELOW * matmul_cost(self.whole_shape)
+            units = [layer[cell] for layer in active]
+            own = bool(occupied[cell]) and matmul_cost(units) <= OWN_COPY_BELOW * matmul_cost(whole_shape)
             if own:
-                self.copies.append(narrowed)
+                self.copies.append(field.for_inference(torch.float32, active=units))
             copy_of_cell.append(len(self.copies) - 1 if own else 0)
         self.copy_of_cell = torch.tensor(copy_of_cell)
 
@@ -74,10 +76,3 @@ class RegionalField:
         unsorted[order] = torch.arange(len(order))
         return torch.cat(parts)[unsorted]
 
-
-def matmul_cost(field: ShapeField) -> int:
-    """Multiply-adds per point of a narrowed copy's hidden and output matmuls after the first layer (the
-    kept units of each layer times all the units of the next, which checks those it leaves out)."""
-    decoder = field.model.network.decoder
-    widths = [len(bias) for _, bias in decoder.hidden_weights] + [1]
-    return sum(kept * width for kept, width in zip(decoder.kept_units, widths[1:]))

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from . import __version__
@@ -393,6 +395,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _one_line_warnings():
+    """Python warnings printed as the command's other warnings are: ``warning: message``, one line."""
+    with warnings.catch_warnings():  # restores the way warnings are shown
+        warnings.showwarning = lambda message, *_, **__: print(f"warning: {message}", file=sys.stderr)
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
     from model.checkpoint import CheckpointError
     from model.samples import SampleError
@@ -413,7 +423,8 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return args.run(args)
+        with _one_line_warnings():
+            return args.run(args)
     except (
         CheckpointError, CompareError, EnvironmentProblem, MeshError, PrepareError, ReconstructError, RegressError,
         RenderError, RigError, SampleError, ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,

@@ -28,6 +28,7 @@ surface again in fp32, gained 1.01-1.07x on the paper-size model and lost
 from __future__ import annotations
 
 import functools
+import warnings
 
 import drjit as dr
 import numpy as np
@@ -97,16 +98,17 @@ class TorchEvaluator:
 
     @functools.cached_property
     def grid_field(self):
-        """The copy the empty-space grid's values come from, made when a grid is first built: the bf16
-        marching copy, else bf16 wherever the CPU computes it natively (grids twice as fast, 2-3% more
-        marching for the corner bound's allowance for their error; bench/HISTORY.md), unless
-        ``portable``. The grid steers the walk, so grazing rays' images depend on it: renders meant to
-        match on every CPU (visual regression) build it in fp32."""
+        """The copy the empty-space grid's values come from, made when a grid is first built: a bf16 one
+        (the marching copy of torch-bf16) wherever the CPU computes bf16 natively (grids twice as fast,
+        2-3% more marching for the corner bound's allowance for their error; bench/HISTORY.md), unless
+        ``portable``; else the fp32 field (emulated bf16 is 5x slower than fp32: a 47 s grid against 9 s
+        for the paper-size DeepSDF on an AVX2 CPU). The grid steers the walk, so grazing rays' images
+        depend on it: renders meant to match on every CPU (visual regression) build it in fp32."""
         from model.field import bf16_units
 
-        if self.march_bf16:
-            return self.march_field
-        return self.precise_field if self.portable or not bf16_units() else self._field.for_inference(torch.bfloat16)
+        if self.portable or not bf16_units():
+            return self.precise_field
+        return self.march_field if self.march_bf16 else self._field.for_inference(torch.bfloat16)
 
     def grid_sdfs(self):
         """The (N, 3) numpy -> (N,) SDF the empty-space grid is built from, and the precise one beside it
@@ -189,6 +191,11 @@ def make_evaluator(name: str, field, portable: bool = False):
     if name == "torch":
         return TorchEvaluator(field, portable=portable)
     if name == "torch-bf16":
+        from model.field import bf16_units
+
+        if not bf16_units():
+            warnings.warn("torch-bf16: this CPU has no native bf16 (AVX-512 BF16 or AMX), so torch emulates it, "
+                          "several times slower than the torch evaluator (README, Benchmarks)", stacklevel=2)
         return TorchEvaluator(field, march_precision="bf16")
     raise ValueError(f"unknown evaluator {name!r} (choose from {', '.join(EVALUATORS)})")
 

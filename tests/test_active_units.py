@@ -83,6 +83,40 @@ def test_a_narrowed_points_value_does_not_depend_on_its_batch():
     assert torch.allclose(together[::64], alone, atol=1e-6) and torch.allclose(together, in_chunks, atol=1e-6)
 
 
+def test_the_units_active_per_region_are_those_of_a_direct_pass(monkeypatch):
+    """Chunked and sorted by region, the masks are the units above zero at some point of each region in
+    one pass over all the points; a region without points keeps none; the cost counts the kept units
+    (rounded up to KEPT_MULTIPLE) times the next layer's width."""
+    import model.active_units
+    from model.active_units import KEPT_MULTIPLE, active_units, kept_count, matmul_cost
+
+    field = ShapeField(build("deepsdf", hidden=(128,) * 4), 1)
+    points = torch.rand(3000, 3, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    regions = (points[:, 0] > 0).long() + 2 * (points[:, 1] > 0.5).long()  # regions 0-3
+    regions[regions == 3] = 4  # region 3 is empty
+    calls = []
+    masks = field.units_active_at(points.numpy(), regions, 5)
+    inference = field.for_inference(torch.float32).model
+    network = inference.network
+    with torch.no_grad():
+        features = network.encoding(points[None])
+        inputs = network.decoder_inputs(inference.codes(torch.tensor([field.shape_index]), features), features)
+        layers = list(network.decoder.hidden(inputs))
+        original = network.decoder.hidden
+        monkeypatch.setattr(network.decoder, "hidden", lambda parts: calls.append(parts[-1].shape[-2]) or original(parts))
+        assert all(torch.equal(a, b) for a, b in zip(active_units(network.decoder, inputs, regions, 5, chunk=1000), masks))
+    assert calls == [1000] * 3
+    for mask, layer in zip(masks, layers):
+        assert not mask[3].any()
+        for region in (0, 1, 2, 4):
+            assert torch.equal(mask[region], (layer[0, regions == region] > 0).any(0))
+    units = [mask[0] for mask in masks]
+    kept = [kept_count(layer) for layer in units]
+    assert all(k % KEPT_MULTIPLE == 0 and int(layer.sum()) <= k <= len(layer) for k, layer in zip(kept, units))
+    next_widths = [len(layer.bias) for layer in network.decoder.layers[1:]]  # the output layer's is 1
+    assert matmul_cost(units) == sum(k * width for k, width in zip(kept, next_widths))
+
+
 def test_only_an_inference_copy_can_be_narrowed():
     from model.active_units import ActiveUnitDecoder, active_units
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from model.field import ShapeField
-from model.regional_field import OWN_COPY_BELOW, ROUTED_FROM, RegionalField, cell_of, matmul_cost
+from model.regional_field import OWN_COPY_BELOW, ROUTED_FROM, RegionalField, cell_of
 from tests.test_active_units import assert_same_values_and_gradients
 from tests.test_model_networks import VARIANTS, build
 
@@ -16,6 +16,10 @@ def in_ball(count: int, seed: int, radius: float = 0.4) -> torch.Tensor:
     generator = torch.Generator().manual_seed(seed)
     directions = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=1)
     return directions * radius * torch.rand(count, 1, generator=generator) ** (1 / 3)
+
+
+def matmul_cost(field: ShapeField) -> int:
+    return field.model.network.decoder.matmul_cost
 
 
 def regional(variant: str) -> tuple[ShapeField, RegionalField]:

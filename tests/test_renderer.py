@@ -126,20 +126,28 @@ def test_a_grid_of_approximate_values_allows_for_their_measured_error():
         assert (bound[occupied] <= distance[occupied] + 1e-6).all() == within
 
 
-def test_the_torch_evaluator_builds_its_grid_in_bf16_only_where_the_cpu_computes_it(monkeypatch):
-    """Where bf16 is native the grid's values come from the bf16 copy, measured against fp32; elsewhere
-    from the fp32 field itself, with nothing to allow for; always from fp32 for portable renders."""
+def test_the_torch_evaluators_build_their_grids_in_bf16_only_where_the_cpu_computes_it(monkeypatch):
+    """Where bf16 is native the grid's values come from a bf16 copy (torch-bf16's marching copy), measured
+    against fp32; elsewhere from the fp32 field itself, with nothing to allow for, and torch-bf16 warns
+    that it emulates bf16; always from fp32 for portable renders."""
+    import warnings
+
     import model.field
     from sdfrender.sdf_evaluators import TorchEvaluator, make_evaluator
 
     field = random_field(resolve_spec("deepsdf-cpu").network)
+    points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
     for units, bf16 in ((["AVX-512 BF16"], True), ([], False)):
         monkeypatch.setattr(model.field, "bf16_units", lambda: units)
-        evaluator = TorchEvaluator(field)
-        sdf, precise = evaluator.grid_sdfs()
-        assert (evaluator.grid_field.dtype == torch.bfloat16) == bf16 and (precise is not None) == bf16
-        points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
-        assert np.abs(sdf(points) - evaluator.precise_field.evaluate(points)).max() < (0.05 if bf16 else 1e-6)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            evaluators = TorchEvaluator(field), make_evaluator("torch-bf16", field)
+        assert [str(warning.message).split(":")[0] for warning in caught] == ([] if bf16 else ["torch-bf16"])
+        for evaluator in evaluators:
+            sdf, precise = evaluator.grid_sdfs()
+            assert (evaluator.grid_field.dtype == torch.bfloat16) == bf16 and (precise is not None) == bf16
+            assert (evaluator.grid_field is evaluator.march_field) == (evaluator.march_bf16 == bf16)
+            assert np.abs(sdf(points) - evaluator.precise_field.evaluate(points)).max() < (0.05 if bf16 else 1e-6)
         portable = make_evaluator("torch", field, portable=True)
         assert portable.grid_field is portable.precise_field and portable.grid_sdfs()[1] is None
 
@@ -497,6 +505,21 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "did you mean cc0/spot" in capsys.readouterr().err
     assert main(["render", "--shape", "cc0/spot", "--resolution", "2", "--out", str(tmp_path / "y")]) == 2
     assert "resolution must be an integer" in capsys.readouterr().err
+
+
+def test_the_commands_print_python_warnings_on_one_line(tmp_path, capsys, monkeypatch):
+    import warnings
+
+    import sdfrender.cli
+
+    def warns(args):
+        warnings.warn("the SDF has no surface inside the unit sphere", stacklevel=2)
+        return 0
+
+    monkeypatch.setattr(sdfrender.cli, "render_command", warns)
+    assert sdfrender.cli.main(["render", "--mesh", "spot.obj", "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().err == "warning: the SDF has no surface inside the unit sphere\n"
+    assert warnings.showwarning is warnings._showwarning_orig  # restored
 
 
 def test_doctor_says_which_evaluator_auto_stands_for(monkeypatch):
