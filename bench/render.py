@@ -116,23 +116,24 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     print(f"{'plain torch sphere tracing (fp32)':<34}{baseline:>10.0f}{np.median(evaluations):>10.2f}{1.0:>12.2f}x")
     print(f"  (pixels hit per frame: {int(np.median(hits))} of {pixels})")
 
+    settings = TraceSettings().for_pixels(rig.pixel_footprint())  # as `sdfrender render` traces this rig
     for name in evaluators:
         evaluator = make_evaluator(name, field)
         start = time.perf_counter()
         grid = prepare_for_tracing(evaluator)
         grid_seconds = time.perf_counter() - start
-        trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, empty_space=grid)  # compile / warm up
+        trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
         seconds, evaluations, together_seconds = [], [], []
         for _ in range(2):  # one frame per trace and FRAMES_PER_TRACE per trace alternate, twice
             for _, origins, directions in views:
                 start = time.perf_counter()
-                result = trace(origins, directions, evaluator, (rig.resolution,) * 2, empty_space=grid)
+                result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
             start, together = time.perf_counter(), 0
             for group in frame_groups(len(views)):
                 rays = [views[index][1:] for index in group]
-                together += trace_views(rays, evaluator, (rig.resolution,) * 2, empty_space=grid)[1]
+                together += trace_views(rays, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)[1]
             together_seconds.append((time.perf_counter() - start) / len(views))
         ms = median_ms(seconds)
         amortized = ms + 1000 * grid_seconds / 24

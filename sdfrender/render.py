@@ -95,14 +95,15 @@ class ShapeRenderer:
 
         from .mesh_render import render_mesh
         from .rigs import pixel_centre_rays
-        from .sphere_tracer import trace_views
+        from .sphere_tracer import TraceSettings, trace_views
 
         sensor_dicts = [self.rig.sensor_dict(frame) for frame in frames]
         rays = [pixel_centre_rays(mi.load_dict(sensor_dict)) for sensor_dict in sensor_dicts]
         size = self.rig.resolution
         neural, evaluations, start = [None] * len(frames), 0, time.perf_counter()
         if self.evaluator is not None:
-            neural, evaluations = trace_views(rays, self.evaluator, (size, size), empty_space=self.grid)
+            settings = TraceSettings().for_pixels(self.rig.pixel_footprint())
+            neural, evaluations = trace_views(rays, self.evaluator, (size, size), settings, empty_space=self.grid)
         neural_seconds = time.perf_counter() - start
         views = []
         for sensor_dict, (_, directions), image in zip(sensor_dicts, rays, neural):

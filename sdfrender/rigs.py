@@ -55,6 +55,10 @@ class Rig:
         """Near and far ray distance of the unit sphere seen from this rig: the depth previews' range."""
         return self.distance - 1.0 - self.near_clip, self.distance + 1.0
 
+    def pixel_footprint(self) -> float:
+        """The width one pixel covers at the rig's distance (the centre of the unit sphere)."""
+        return 2 * self.distance * math.tan(math.radians(self.fov_deg) / 2) / self.resolution
+
     def with_overrides(self, frames: int | None = None, resolution: int | None = None) -> "Rig":
         changes = {key: value for key, value in (("frames", frames), ("resolution", resolution)) if value is not None}
         return replace(self, **changes).validate()

@@ -9,8 +9,9 @@ compacted with ``dr.compress``):
    delta = 0.1) and can overestimate beyond it, so steps never exceed
    ``max_step``; ``step_factor < 1`` absorbs small overestimates near the
    surface, and the minimum step (about half a pixel's footprint at the
-   rigs' distance) makes the ray cross the surface instead of creeping
-   towards it. Steps are over-relaxed (w = ``over_relaxation``, Keinert et
+   shipped rigs' distance at 256^2, and at most half of it at any rig:
+   ``TraceSettings.for_pixels``) makes the ray cross the surface instead of
+   creeping towards it. Steps are over-relaxed (w = ``over_relaxation``, Keinert et
    al. 2014, "Enhanced Sphere Tracing"): where an over-relaxed step was
    longer than the plain one and the unbounding spheres of its two samples
    do not overlap, the ray steps back and goes on with w = 1, so rays
@@ -74,7 +75,8 @@ wider: beyond it, no error the evaluator measured could flip a value's sign.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import drjit as dr
 import numpy as np
@@ -98,6 +100,17 @@ class TraceSettings:
     precise_band: float = 1e-3  # imprecise (bf16) marching values below this are evaluated again precisely; the
     # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (README)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
+
+    def for_pixels(self, footprint: float) -> "TraceSettings":
+        """These settings with a minimum step of at most half a pixel's ``footprint`` at the shape (a rig's
+        :meth:`~sdfrender.rigs.Rig.pixel_footprint`), the secant cap and step limit scaled with it: finer
+        renders cross only thinner features unseen. The shipped rigs (8.5e-3 at 256^2) keep 4e-3 up to
+        256^2; at 512^2 a frame of the paper-size airplane missed 2-3 pixels of a careful trace's 33k
+        hits instead of 18-20, for 1.22x the evaluations (bench/HISTORY.md)."""
+        min_step = min(self.min_step, footprint / 2)
+        finer = self.min_step / min_step
+        return replace(self, min_step=min_step, max_secant_step=self.max_secant_step / finer,
+                                   max_steps=math.ceil(self.max_steps * finer))
 
     def precise_band_of(self, evaluator) -> float:
         """The band below which ``evaluator``'s marching values are evaluated again precisely."""

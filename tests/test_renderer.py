@@ -446,6 +446,33 @@ def test_a_field_that_is_never_hit_gives_empty_images_and_a_warning(tmp_path):
     assert (tmp_path / "frames" / "001" / "neural_depth.exr").is_file()
 
 
+def test_the_minimum_step_is_at_most_half_a_pixel_at_the_shape(monkeypatch):
+    """The shipped rigs keep the default steps up to 256^2; finer renders take finer steps, and the
+    renderer traces with them."""
+    import sdfrender.sphere_tracer
+    from sdfrender.render import ShapeRenderer
+    from sdfrender.sdf_evaluators import AnalyticSphere
+    from sdfrender.sphere_tracer import TraceSettings
+
+    default = TraceSettings()
+    for name in ("turntable", "evaluation", "regression"):
+        assert default.for_pixels(load_rig(name).pixel_footprint()) == default
+    rig = load_rig("turntable").with_overrides(frames=1, resolution=1024)
+    assert rig.pixel_footprint() == pytest.approx(6 * np.tan(np.radians(20)) / 1024)
+    finer = default.for_pixels(rig.pixel_footprint())
+    assert finer.min_step == pytest.approx(rig.pixel_footprint() / 2) and finer.min_step < default.min_step / 3
+    assert finer.max_secant_step / finer.min_step == pytest.approx(default.max_secant_step / default.min_step)
+    assert finer.max_steps * finer.min_step >= default.max_steps * default.min_step
+    traced = []
+    trace_views = sdfrender.sphere_tracer.trace_views
+    monkeypatch.setattr(sdfrender.sphere_tracer, "trace_views",
+                        lambda rays, evaluator, resolution, settings, **kwargs: traced.append(settings) or
+                        trace_views(rays, evaluator, resolution, settings, **kwargs))
+    ShapeRenderer(rig.with_overrides(resolution=64), evaluator=AnalyticSphere(0.5)).view(0)
+    ShapeRenderer(rig, evaluator=AnalyticSphere(0.5)).view(0)
+    assert traced == [default, finer]
+
+
 def test_rig_values_are_checked(tmp_path):
     with pytest.raises(RigError, match="resolution"):
         load_rig("turntable").with_overrides(resolution=3)
