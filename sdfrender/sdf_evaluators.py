@@ -101,8 +101,8 @@ class TorchEvaluator:
         """The copy the empty-space grid's values come from, made when a grid is first built: a bf16 one
         (the marching copy of torch-bf16) wherever the CPU computes bf16 natively (grids twice as fast,
         2-3% more marching for the corner bound's allowance for their error; bench/HISTORY.md), unless
-        ``portable``; else the fp32 field (emulated bf16 is 5x slower than fp32: a 47 s grid against 9 s
-        for the paper-size DeepSDF on an AVX2 CPU). The grid steers the walk, so grazing rays' images
+        ``portable``; else the fp32 field (emulated bf16 is slow: on an AVX2 CPU torch-bf16's grid of the
+        paper-size DeepSDF took 47 s from its bf16 copy, torch's 8.6 s from fp32, in one run). The grid steers the walk, so grazing rays' images
         depend on it: renders meant to match on every CPU (visual regression) build it in fp32."""
         from model.field import bf16_units
 
