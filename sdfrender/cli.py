@@ -177,17 +177,24 @@ def render_command(args: argparse.Namespace) -> int:
 
         mesh, _ = load_normalized(args.mesh)
         out = args.out or Path("renders") / args.mesh.stem / rig.name
-        report = render_turntable(rig, out, gt_mesh=(mesh.vertices, mesh.faces), label=args.mesh.name, progress=not args.quiet)
+        report = render_turntable(rig, out, gt_mesh=(mesh.vertices, mesh.faces), label=args.mesh.name, progress=not args.quiet,
+                                  gt_source=str(args.mesh))
     else:
         from .experiment_shapes import load_shape
-        from .shipped_default import shipped_experiment
+        from .shipped_default import shipped_experiment, shipped_gt_mesh
 
         experiment = args.experiment or shipped_experiment()
         shape = load_shape(experiment, args.shape)
-        if shape.gt_mesh is None:
+        gt_mesh, gt_source = shape.gt_mesh, None
+        if gt_mesh is None and args.experiment is None:  # the shipped default's meshes are shipped or generated
+            found = shipped_gt_mesh(args.shape)
+            if found is not None:
+                gt_mesh, gt_source = (found[0].vertices, found[0].faces), found[1]
+        if gt_mesh is None:
             print(f"warning: {args.shape}: its dataset's GT mesh is not at hand; rendering the neural SDF alone", file=sys.stderr)
         out = args.out or experiment / "renders" / args.shape / rig.name
-        report = render_turntable(rig, out, shape.field, shape.gt_mesh, args.evaluator, label=args.shape, progress=not args.quiet)
+        report = render_turntable(rig, out, shape.field, gt_mesh, args.evaluator, label=args.shape, progress=not args.quiet,
+                                  gt_source=gt_source)
     seconds = [frame["seconds_neural"] for frame in report["frames"]]
     print(f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out} "
           f"(neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] else

@@ -150,8 +150,9 @@ def _grouped_views(renderer: ShapeRenderer, count: int):
 
 
 def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
-                     label: str = "", smooth_gt: bool = False, progress: bool = True) -> dict:
-    """Render every frame of ``rig`` into ``out``; return (and write) ``render.json``."""
+                     label: str = "", smooth_gt: bool = False, progress: bool = True, gt_source: str | None = None) -> dict:
+    """Render every frame of ``rig`` into ``out``; return (and write) ``render.json``. ``gt_mesh``: a mesh
+    file, or (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``)."""
     from tqdm import tqdm
 
     from .image_files import write_gif
@@ -176,7 +177,7 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
     scored = [record for record in frames if "silhouette_iou" in record]
     report = {
         "shape": label, "rig": rig.to_dict(), "evaluator": evaluator if field is not None else None,
-        "gt_mesh": str(gt_mesh) if gt_mesh is not None else None,
+        "gt_mesh": gt_source or (str(gt_mesh) if isinstance(gt_mesh, (str, Path)) else None),
         "empty_space_grid": {"seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
                              "occupied_fraction": renderer.grid.occupied_fraction,
                              "value_error": renderer.grid.value_error} if renderer.grid else None,

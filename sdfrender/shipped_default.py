@@ -22,6 +22,27 @@ def shipped_experiment() -> Path:
     return SHIPPED_EXPERIMENT
 
 
+def shipped_gt_mesh(shape_id: str):
+    """A shipped default shape's GT mesh, normalized as ``prepare`` normalized it, from the mesh it was
+    prepared from (a CC0 mesh of ``scenes/meshes``, or a generated solid, written again: the same every
+    time): (TriangleMesh, where it came from), or None for an id the default was not trained on."""
+    import tempfile
+
+    from .generated_shapes import write_generated_meshes
+    from .prepare import load_normalized
+
+    group, _, name = shape_id.partition("/")
+    if group == "cc0" and (SCENES / "meshes" / "cc0" / f"{name}.obj").is_file():
+        path = SCENES / "meshes" / "cc0" / f"{name}.obj"
+        return load_normalized(path)[0], str(path)
+    if group == "generated":
+        with tempfile.TemporaryDirectory() as folder:
+            paths = {path.stem: path for path in write_generated_meshes(Path(folder))}
+            if name in paths:
+                return load_normalized(paths[name])[0], f"sdfrender.generated_shapes: {name}"
+    return None
+
+
 def copy_slim_experiment(experiment: Path, target: Path) -> None:
     """Copy an experiment's spec, its checkpoint without optimizer state and its training log (epoch and
     losses only) into ``target``: a trained model small enough to keep in the repository."""

@@ -527,11 +527,25 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
                  "--out", str(out), "--quiet"]) == 0
     depth = read_exr(out / "frames" / "001" / "gt_depth.exr")["Z"]
     assert depth.shape == (32, 32) and (depth > 0).any()
-    assert (out / "turntable.gif").is_file() and (out / "render.json").is_file()
+    assert (out / "turntable.gif").is_file()
+    assert json.loads((out / "render.json").read_text())["gt_mesh"] == str(shipped_meshes / "cc0" / "spot.obj")
     assert main(["render", "--shape", "cc0/spott", "--frames", "1", "--resolution", "16", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean cc0/spot" in capsys.readouterr().err
     assert main(["render", "--shape", "cc0/spot", "--resolution", "2", "--out", str(tmp_path / "y")]) == 2
     assert "resolution must be an integer" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("shape", "source"), [("generated/box", "sdfrender.generated_shapes: box"), ("cc0/bob", "bob.obj")])
+def test_rendering_a_shape_of_the_shipped_default_renders_its_gt_beside_it(tmp_path, capsys, shape, source):
+    """The shipped default records no dataset; its shapes' GT comes from the meshes it was prepared from."""
+    from sdfrender.cli import main
+
+    assert main(["render", "--shape", shape, "--frames", "1", "--resolution", "32", "--out", str(tmp_path), "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    report = json.loads((tmp_path / "render.json").read_text())
+    assert report["gt_mesh"].endswith(source) and report["frames"][0]["gt_pixels_hit"] > 0
+    assert report["image_metrics"]["silhouette_iou"] > 0.9  # the GT lies where the model learned it
+    assert (tmp_path / "frames" / "000" / "gt_depth.exr").is_file() and (tmp_path / "frames" / "000" / "normal_error.png").is_file()
 
 
 def test_the_commands_print_python_warnings_on_one_line(tmp_path, capsys, monkeypatch):
