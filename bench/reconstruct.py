@@ -5,9 +5,11 @@ split, in one run: DeepSDF's fit (800 iterations of 8000 samples) and
 coarse-to-fine marching cubes at --resolution, whose evaluations are
 compared with the (resolution + 1)^3 points of a dense grid. Meshing runs
 as `reconstruct` does (bf16 where the CPU has it, values near the surface
-in fp32) and, as the baseline, in fp32 alone (each --repeats times, the fastest
-counted); the largest distance between
-the two meshes' vertices is printed (0 when they are the same mesh).
+in fp32; the points near the surface through copies narrowed to the hidden
+units active there, model.regional_field), in fp32 alone (narrowed too), and,
+as the baseline, through the whole fp32 network (each --repeats times, the
+fastest counted); the largest distance between the first two meshes'
+vertices and the baseline's is printed (0 when they are the same mesh).
 
     python bench/reconstruct.py EXP [--data DATA] [--split test] [--shapes 4] [--resolution 256] [--repeats 2]
 """
@@ -20,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -47,7 +50,7 @@ def main() -> None:
     fit = FitSpec(precision=default_precision())
     print(f"fit: {fit.iterations} iterations x {fit.samples} samples, {fit.precision}; meshing at N = {args.resolution}")
     print(f"{'shape':<28}{'fit s':>8}{'mesh s':>8}{'total s':>9}{'evaluations':>13}{'of dense':>10}"
-          f"{'fp32 mesh':>10}{'vertex gap':>11}")
+          f"{'fp32 mesh':>10}{'whole fp32':>11}{'vertex gap':>11}")
     rows = []
     for shape_id in dataset.split_shapes(args.split)[: args.shapes]:
         samples = ShapeSamples.load([shape_id], [dataset.samples(shape_id)])
@@ -57,15 +60,18 @@ def main() -> None:
         field = ShapeField(fitted, 0)
         mixed_sdf = field.meshing_sdf(fit.precision, args.resolution)  # as reconstruct meshes
         fp32_sdf = field.meshing_sdf("fp32", args.resolution)
+        whole_sdf = field.for_inference(torch.float32).evaluate  # no narrowing
         mesh, mesh_s = best_of(args.repeats, lambda: extract_mesh(mixed_sdf, args.resolution))
-        baseline, baseline_s = best_of(args.repeats, lambda: extract_mesh(fp32_sdf, args.resolution))
-        rows.append((fitted_at - start, mesh_s, baseline_s, mesh.evaluations / mesh.dense_evaluations))
-        print(f"{shape_id:<28}{rows[-1][0]:>8.1f}{rows[-1][1]:>8.1f}{rows[-1][0] + rows[-1][1]:>9.1f}"
-              f"{mesh.evaluations:>13,}{rows[-1][3]:>10.1%}{baseline_s:>10.1f}{vertex_gap(mesh, baseline):>11.1e}", flush=True)
-    fit_s, mesh_s, baseline_s, share = np.median(np.array(rows), axis=0)
+        fp32, fp32_s = best_of(args.repeats, lambda: extract_mesh(fp32_sdf, args.resolution))
+        baseline, baseline_s = best_of(args.repeats, lambda: extract_mesh(whole_sdf, args.resolution))
+        rows.append((fitted_at - start, mesh_s, fp32_s, baseline_s, mesh.evaluations / mesh.dense_evaluations))
+        gap = max(vertex_gap(mesh, baseline), vertex_gap(fp32, baseline))
+        print(f"{shape_id:<28}{rows[-1][0]:>8.1f}{mesh_s:>8.1f}{rows[-1][0] + mesh_s:>9.1f}"
+              f"{mesh.evaluations:>13,}{rows[-1][4]:>10.1%}{fp32_s:>10.1f}{baseline_s:>11.1f}{gap:>11.1e}", flush=True)
+    fit_s, mesh_s, fp32_s, baseline_s, share = np.median(np.array(rows), axis=0)
     print(f"median: fit {fit_s:.1f} s, mesh {mesh_s:.1f} s, total {fit_s + mesh_s:.1f} s per shape; "
-          f"meshing evaluates {share:.1%} of the dense grid; fp32 meshing {baseline_s:.1f} s "
-          f"({baseline_s / mesh_s:.2f}x the time)")
+          f"meshing evaluates {share:.1%} of the dense grid; fp32 meshing {fp32_s:.1f} s, through the whole "
+          f"fp32 network {baseline_s:.1f} s ({baseline_s / mesh_s:.2f}x and {baseline_s / fp32_s:.2f}x the time)")
 
 
 def best_of(repeats: int, run):

@@ -90,24 +90,11 @@ class ShapeField:
             values = self.in_chunks(torch.as_tensor(points, dtype=torch.float32, device=device), chunk)
         return values.cpu().numpy()
 
-    def meshing_sdf(self, precision: str, resolution: int, exact_voxels: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
-        """A fast SDF for meshing at ``resolution``: the fp32 or bf16 inference copy; with bf16,
-        every value within ``exact_voxels`` voxels of zero is recomputed in fp32. Those include
-        the values that place marching-cubes vertices (both ends of an edge that crosses zero),
-        so the mesh is the fp32 mesh; bf16's error (about 1e-3) only touches values far from
-        the surface, where it cannot flip a sign."""
-        precise = self.for_inference(torch.float32)
-        if precision == "fp32":
-            return precise.evaluate
-        fast, exact_below = self.for_inference(torch.bfloat16), exact_voxels * 2.0 / resolution
-
-        def sdf(points: np.ndarray) -> np.ndarray:
-            values = fast.evaluate(points)
-            near = np.abs(values) < exact_below
-            values[near] = precise.evaluate(points[near])
-            return values
-
-        return sdf
+    def meshing_sdf(self, precision: str, resolution: int, exact_voxels: float = 2.0) -> "MeshingSDF":
+        """A fast SDF for meshing at ``resolution`` (:class:`MeshingSDF`): the fp32 or bf16 inference
+        copy; with bf16, every value within ``exact_voxels`` voxels of zero is recomputed in fp32."""
+        return MeshingSDF(self, self.for_inference(torch.float32),
+                          self.for_inference(torch.bfloat16) if precision == "bf16" else None, exact_voxels * 2.0 / resolution)
 
     def export(self) -> dict[str, np.ndarray]:
         """Every tensor the forward pass needs, weight norm folded in, and this shape's code."""
@@ -127,3 +114,31 @@ def _folded_state(network: SDFNetwork) -> dict[str, torch.Tensor]:
         if hasattr(module, "parametrizations"):
             tensors[f"{name}.weight"] = module.weight.detach()
     return tensors
+
+
+class MeshingSDF:
+    """(M, 3) numpy points -> (M,) SDF values for marching cubes.
+
+    With a bf16 copy (``fast``), every value below ``exact_below`` is recomputed by the fp32 one
+    (``precise``). Those include the values that place marching-cubes vertices (both ends of an edge
+    that crosses zero), so the mesh is the fp32 mesh; bf16's error (about 1e-3) only touches values far
+    from the surface, where it cannot flip a sign. :meth:`narrowed_near` is the same SDF with its fp32
+    copy narrowed, region by region, to the hidden units active near given points
+    (:class:`model.regional_field.RegionalField`): the same values up to rounding, which
+    :func:`model.meshing.extract_mesh` takes for the points near the surface."""
+
+    def __init__(self, field: ShapeField, precise, fast: ShapeField | None, exact_below: float):
+        self.field, self.precise, self.fast, self.exact_below = field, precise, fast, exact_below
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        if self.fast is None:
+            return self.precise.evaluate(points)
+        values = self.fast.evaluate(points)
+        near = np.abs(values) < self.exact_below
+        values[near] = self.precise.evaluate(points[near])
+        return values
+
+    def narrowed_near(self, points: np.ndarray) -> "MeshingSDF":
+        from .regional_field import RegionalField
+
+        return MeshingSDF(self.field, RegionalField(self.field, points), self.fast, self.exact_below)

@@ -11,7 +11,11 @@ points evaluated) only where every corner is within the block diagonal (times
 too). A true SDF is 1-Lipschitz, so in every other block the farthest
 corner's ball, or the balls of all corners, cover the block, which gets their
 sign: the mesh is the one a dense evaluation would give (tested), at a
-fraction of the cost.
+fraction of the cost. An SDF with a ``narrowed_near(points)`` method (a
+field's :meth:`~model.field.ShapeField.meshing_sdf`) is narrowed to the
+hidden units active at a sample of the points to refine before it
+evaluates them (:mod:`model.regional_field`: the same values up to
+rounding, fewer multiply-adds).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 SDFFunction = Callable[[np.ndarray], np.ndarray]
+NARROWING_SAMPLES = 16384  # points of the blocks to refine at which a narrowing SDF finds the units they use
 
 
 @dataclass
@@ -109,9 +114,12 @@ def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safet
     diagonal = np.sqrt(3.0) * (axis[block] - axis[0])
     volume = np.pad(_cells(sign, block), ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)
     evaluate = block_corners(_cells(refine, block))  # every grid point of the blocks to refine
-    index = np.argwhere(evaluate)
-    volume[evaluate] = _evaluate(sdf, axis[index].astype(np.float32))
-    return volume, coarse_evaluations + len(index)
+    points = axis[np.argwhere(evaluate)].astype(np.float32)
+    if hasattr(sdf, "narrowed_near") and len(points):  # a field that can leave out the units unused there
+        sample = np.random.default_rng(0).permutation(len(points))[:NARROWING_SAMPLES]
+        sdf = sdf.narrowed_near(points[sample])
+    volume[evaluate] = _evaluate(sdf, points)
+    return volume, coarse_evaluations + len(points)
 
 
 def block_corners(blocks: np.ndarray) -> np.ndarray:

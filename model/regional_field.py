@@ -76,3 +76,8 @@ class RegionalField:
         unsorted[order] = torch.arange(len(order))
         return torch.cat(parts)[unsorted]
 
+    def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
+        """SDF of many (N, 3) numpy points without gradients."""
+        with torch.no_grad():
+            return self.in_chunks(torch.as_tensor(points, dtype=torch.float32), chunk).numpy()
+
