@@ -18,7 +18,9 @@ through the whole decoder), so the values are the whole field's up to
 rounding, wherever a point lies; the cells only decide how fast. Batches of
 fewer than ``ROUTED_FROM`` points, where splitting them would leave the
 matmuls too few rows to be efficient, go through the whole-shape copy,
-narrowed to the units of all the cells together.
+narrowed to the units of all the cells together. The renderer's torch
+evaluator (``sdfrender.sdf_evaluators``) and meshing
+(:class:`model.field.MeshingSDF`) evaluate near the surface through one.
 """
 
 from __future__ import annotations
