@@ -181,12 +181,12 @@ def render_command(args: argparse.Namespace) -> int:
                                   gt_source=str(args.mesh))
     else:
         from .experiment_shapes import load_shape
-        from .shipped_default import shipped_experiment, shipped_gt_mesh
+        from .shipped_default import SHIPPED_EXPERIMENT, shipped_experiment, shipped_gt_mesh
 
         experiment = args.experiment or shipped_experiment()
         shape = load_shape(experiment, args.shape)
         gt_mesh, gt_source = shape.gt_mesh, None
-        if gt_mesh is None and args.experiment is None:  # the shipped default's meshes are shipped or generated
+        if gt_mesh is None and experiment.resolve() == SHIPPED_EXPERIMENT.resolve():  # its meshes: shipped or generated
             found = shipped_gt_mesh(args.shape)
             if found is not None:
                 gt_mesh, gt_source = (found[0].vertices, found[0].faces), found[1]

@@ -535,12 +535,16 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "resolution must be an integer" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("shape", "source"), [("generated/box", "sdfrender.generated_shapes: box"), ("cc0/bob", "bob.obj")])
-def test_rendering_a_shape_of_the_shipped_default_renders_its_gt_beside_it(tmp_path, capsys, shape, source):
+@pytest.mark.parametrize(("shape", "source", "experiment"), [("generated/box", "sdfrender.generated_shapes: box", []),
+                                                            ("cc0/bob", "bob.obj", ["--experiment", "scenes/default"])])
+def test_rendering_a_shape_of_the_shipped_default_renders_its_gt_beside_it(tmp_path, capsys, monkeypatch, shape, source, experiment):
     """The shipped default records no dataset; its shapes' GT comes from the meshes it was prepared from."""
     from sdfrender.cli import main
+    from sdfrender.shipped_default import SHIPPED_EXPERIMENT
 
-    assert main(["render", "--shape", shape, "--frames", "1", "--resolution", "32", "--out", str(tmp_path), "--quiet"]) == 0
+    monkeypatch.chdir(SHIPPED_EXPERIMENT.parents[1])  # where scenes/default names it
+    assert main(["render", "--shape", shape, *experiment, "--frames", "1", "--resolution", "32", "--out", str(tmp_path),
+                 "--quiet"]) == 0
     assert "warning" not in capsys.readouterr().err
     report = json.loads((tmp_path / "render.json").read_text())
     assert report["gt_mesh"].endswith(source) and report["frames"][0]["gt_pixels_hit"] > 0
