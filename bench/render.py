@@ -14,7 +14,9 @@ first training shape, over --frames views of the turntable rig, in one run:
   and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Also the largest bf16-vs-fp32 SDF difference near the surface (what the
-tracer's precise band must exceed). Medians over frames.
+tracer's precise band must exceed), and for the fp32 torch evaluator its
+frame's network arithmetic against this run's best fp32 GEMM rate (the least
+time its matmuls can take here). Medians over frames.
 
     python bench/render.py EXP [EXP ...] [--frames 4] [--resolution 256] [--skip-coopvec]
 """
@@ -81,6 +83,30 @@ def median_ms(seconds: list[float]) -> float:
     return 1000 * float(np.median(seconds))
 
 
+def gemm_rate(rows: int = 4096, width: int = 512, rounds: int = 10, calls: int = 20) -> float:
+    """This machine's best fp32 FLOP/s on torch's threads for a hidden layer's matmul (rows x width x width)."""
+    x, weight, bias = torch.randn(rows, width), torch.randn(width, width), torch.randn(width)
+    torch.addmm(bias, x, weight.t())
+    best = 0.0
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(calls):
+            torch.addmm(bias, x, weight.t())
+        best = max(best, 2 * rows * width * width * calls / (time.perf_counter() - start))
+    return best
+
+
+def arithmetic_bound(narrowed: RegionalField, evaluations: float, normals: float) -> str:
+    """A frame's network arithmetic, at most about: every point through the whole-shape copy (the octants'
+    copies cost less; the first layer, a few inputs per point, is left out) and a normal's backward pass
+    counted as much again; and the time this machine's matmuls take for it at their best rate."""
+    per_point = 2 * narrowed.whole_shape.model.network.decoder.matmul_cost
+    flop, rate = per_point * (evaluations + 2 * normals), gemm_rate()
+    return (f"    (its network arithmetic: up to about {flop / 1e9:.0f} GFLOP per frame, {evaluations / 1e3:.1f}k evaluations "
+            f"and {normals / 1e3:.1f}k normals at {per_point / 1e6:.2f} MFLOP per point; at this run's best fp32 GEMM "
+            f"rate, 4096 x 512 x 512: {rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")
+
+
 def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) -> None:
     model, shape_ids, spec = load_trained(experiment)
     field = ShapeField(model, 0)
@@ -123,13 +149,14 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         grid = prepare_for_tracing(evaluator)
         grid_seconds = time.perf_counter() - start
         trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
-        seconds, evaluations, together_seconds = [], [], []
+        seconds, evaluations, together_seconds, traced_hits = [], [], [], []
         for _ in range(2):  # one frame per trace and FRAMES_PER_TRACE per trace alternate, twice
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
+                traced_hits.append(int(result.image.hit.sum()))
             start, together = time.perf_counter(), 0
             for group in frame_groups(len(views)):
                 rays = [views[index][1:] for index in group]
@@ -154,6 +181,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
             per_cell = np.mean(own, axis=0).round().astype(int).tolist() if own else "none"
             print(f"    (its time includes narrowing the precise field to the units active near the surface: kept "
                   f"{whole_shape} of {widths}; {len(own)} octants with their own, on average {per_cell})")
+            if evaluator.march_is_precise:
+                print(arithmetic_bound(narrowed, np.median(evaluations) * pixels, np.median(traced_hits)))
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
