@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mitsuba as mi  # noqa: E402
 
+from bench.train import gemm_peak  # noqa: E402
 from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
@@ -83,25 +84,12 @@ def median_ms(seconds: list[float]) -> float:
     return 1000 * float(np.median(seconds))
 
 
-def gemm_rate(rows: int = 4096, width: int = 512, rounds: int = 10, calls: int = 20) -> float:
-    """This machine's best fp32 FLOP/s on torch's threads for a hidden layer's matmul (rows x width x width)."""
-    x, weight, bias = torch.randn(rows, width), torch.randn(width, width), torch.randn(width)
-    torch.addmm(bias, x, weight.t())
-    best = 0.0
-    for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(calls):
-            torch.addmm(bias, x, weight.t())
-        best = max(best, 2 * rows * width * width * calls / (time.perf_counter() - start))
-    return best
-
-
 def arithmetic_bound(narrowed: RegionalField, evaluations: float, normals: float) -> str:
     """A frame's network arithmetic, at most about: every point through the whole-shape copy (the octants'
     copies cost less; the first layer, a few inputs per point, is left out) and a normal's backward pass
     counted as much again; and the time this machine's matmuls take for it at their best rate."""
     per_point = 2 * narrowed.whole_shape.model.network.decoder.matmul_cost
-    flop, rate = per_point * (evaluations + 2 * normals), gemm_rate()
+    flop, rate = per_point * (evaluations + 2 * normals), gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
     return (f"    (its network arithmetic: up to about {flop / 1e9:.0f} GFLOP per frame, {evaluations / 1e3:.1f}k evaluations "
             f"and {normals / 1e3:.1f}k normals at {per_point / 1e6:.2f} MFLOP per point; at this run's best fp32 GEMM "
             f"rate, 4096 x 512 x 512: {rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")

@@ -37,10 +37,13 @@ SCENES, SAMPLES_PER_SCENE = 8, 1024  # 8192 samples per pass, the default --chun
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
-def gemm_peak(dtype: torch.dtype, repeats: int = 5) -> float:
-    """Best FLOP/s over square GEMMs and the paper model's own layer shape."""
+GEMM_SHAPES = ((1024, 1024, 1024), (2048, 2048, 2048), (4096, 4096, 4096), (SCENES * SAMPLES_PER_SCENE, 512, 512))
+
+
+def gemm_peak(dtype: torch.dtype, repeats: int = 5, shapes: tuple[tuple[int, int, int], ...] = GEMM_SHAPES) -> float:
+    """Best FLOP/s over ``shapes`` (m, k, n): by default square GEMMs and the paper model's own layer shape."""
     best = 0.0
-    for m, k, n in [(1024, 1024, 1024), (2048, 2048, 2048), (4096, 4096, 4096), (SCENES * SAMPLES_PER_SCENE, 512, 512)]:
+    for m, k, n in shapes:
         a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
         torch.mm(a, b)
         for _ in range(repeats):

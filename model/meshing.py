@@ -27,7 +27,6 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 SDFFunction = Callable[[np.ndarray], np.ndarray]
-NARROWING_SAMPLES = 16384  # points of the blocks to refine at which a narrowing SDF finds the units they use
 
 
 @dataclass
@@ -116,7 +115,9 @@ def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safet
     evaluate = block_corners(_cells(refine, block))  # every grid point of the blocks to refine
     points = axis[np.argwhere(evaluate)].astype(np.float32)
     if hasattr(sdf, "narrowed_near") and len(points):  # a field that can leave out the units unused there
-        sample = np.random.default_rng(0).permutation(len(points))[:NARROWING_SAMPLES]
+        from .regional_field import SAMPLE_POINTS
+
+        sample = np.random.default_rng(0).permutation(len(points))[:SAMPLE_POINTS]
         sdf = sdf.narrowed_near(points[sample])
     volume[evaluate] = _evaluate(sdf, points)
     return volume, coarse_evaluations + len(points)

@@ -33,6 +33,7 @@ from .field import ShapeField
 
 CELLS = 2  # cells per axis: octants
 ROUTED_FROM = 8192  # batches of at least this many points are evaluated cell by cell
+SAMPLE_POINTS = 16384  # points near where a field will be evaluated at which its users find the units each cell uses
 OWN_COPY_BELOW = 0.85  # a cell gets a copy of its own where that copy's matmuls cost at most this much of the
 # whole-shape copy's; elsewhere splitting the batch costs more than it saves (bench/HISTORY.md)
 

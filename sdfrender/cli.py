@@ -181,20 +181,15 @@ def render_command(args: argparse.Namespace) -> int:
                                   gt_source=str(args.mesh))
     else:
         from .experiment_shapes import load_shape
-        from .shipped_default import SHIPPED_EXPERIMENT, shipped_experiment, shipped_gt_mesh
+        from .shipped_default import shipped_experiment
 
         experiment = args.experiment or shipped_experiment()
         shape = load_shape(experiment, args.shape)
-        gt_mesh, gt_source = shape.gt_mesh, None
-        if gt_mesh is None and experiment.resolve() == SHIPPED_EXPERIMENT.resolve():  # its meshes: shipped or generated
-            found = shipped_gt_mesh(args.shape)
-            if found is not None:
-                gt_mesh, gt_source = (found[0].vertices, found[0].faces), found[1]
-        if gt_mesh is None:
+        if shape.gt_mesh is None:
             print(f"warning: {args.shape}: its dataset's GT mesh is not at hand; rendering the neural SDF alone", file=sys.stderr)
         out = args.out or experiment / "renders" / args.shape / rig.name
-        report = render_turntable(rig, out, shape.field, gt_mesh, args.evaluator, label=args.shape, progress=not args.quiet,
-                                  gt_source=gt_source)
+        report = render_turntable(rig, out, shape.field, shape.gt_mesh, args.evaluator, label=args.shape,
+                                  progress=not args.quiet, gt_source=shape.gt_source)
     seconds = [frame["seconds_neural"] for frame in report["frames"]]
     print(f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out} "
           f"(neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] else

@@ -18,7 +18,8 @@ class ExperimentShape:
     shape_id: str
     field: object            # model.field.ShapeField
     source: str              # "train" or "reconstructions/<split>"
-    gt_mesh: Path | None     # the dataset's normalized GT mesh, when the dataset is at hand
+    gt_mesh: object          # the normalized GT mesh, when at hand: the dataset's file, or (vertices, faces)
+    gt_source: str | None    # where the GT mesh came from (for render.json)
 
 
 def reconstructed_ids(experiment: Path) -> dict[str, Path]:
@@ -46,6 +47,7 @@ def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape
     from model.field import ShapeField
 
     from .reconstruct import ReconstructError, experiment_dataset
+    from .shipped_default import SHIPPED_EXPERIMENT, shipped_gt_mesh
 
     trained = trained or load_trained(Path(experiment))
     model, shape_ids, _ = trained
@@ -64,4 +66,10 @@ def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape
         mesh = experiment_dataset(Path(experiment), None).mesh(shape_id)
     except ReconstructError:
         mesh = None
-    return ExperimentShape(shape_id, field, source, mesh if mesh is not None and mesh.is_file() else None)
+    if mesh is not None and mesh.is_file():
+        return ExperimentShape(shape_id, field, source, mesh, str(mesh))
+    if Path(experiment).resolve() == SHIPPED_EXPERIMENT.resolve():  # no dataset: its meshes are shipped or generated
+        found = shipped_gt_mesh(shape_id)
+        if found is not None:
+            return ExperimentShape(shape_id, field, source, (found[0].vertices, found[0].faces), found[1])
+    return ExperimentShape(shape_id, field, source, None, None)

@@ -35,7 +35,6 @@ import numpy as np
 import torch
 
 EVALUATORS = ("coopvec", "torch", "torch-bf16")
-ACTIVITY_SAMPLES = 16384  # points over the grid's surface blocks at which a torch evaluator finds the active units
 AUTO = "auto"  # torch-bf16 where the CPU has AMX, else torch (the faster on each: README, Benchmarks)
 
 
@@ -102,8 +101,9 @@ class TorchEvaluator:
         (the marching copy of torch-bf16) wherever the CPU computes bf16 natively (grids twice as fast,
         2-3% more marching for the corner bound's allowance for their error; bench/HISTORY.md), unless
         ``portable``; else the fp32 field (emulated bf16 is slow: on an AVX2 CPU torch-bf16's grid of the
-        paper-size DeepSDF took 47 s from its bf16 copy, torch's 8.6 s from fp32, in one run). The grid steers the walk, so grazing rays' images
-        depend on it: renders meant to match on every CPU (visual regression) build it in fp32."""
+        paper-size DeepSDF took 47 s from its bf16 copy, torch's 8.6 s from fp32, in one run). The grid
+        steers the walk, so grazing rays' images depend on it: renders meant to match on every CPU (visual
+        regression) build it in fp32."""
         from model.field import bf16_units
 
         if self.portable or not bf16_units():
@@ -212,7 +212,9 @@ def prepare_for_tracing(evaluator):
     sdf, precise = evaluator.grid_sdfs()
     grid = EmptySpaceGrid.from_sdf(sdf, precise_sdf=precise)
     if len(grid.surface_blocks):
-        evaluator.narrow_to(grid.points_near_surface(ACTIVITY_SAMPLES))
+        from model.regional_field import SAMPLE_POINTS
+
+        evaluator.narrow_to(grid.points_near_surface(SAMPLE_POINTS))
     return grid
 
 

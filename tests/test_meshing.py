@@ -105,8 +105,7 @@ def test_meshing_a_field_narrows_it_near_the_surface_and_gives_the_same_mesh(mon
 
     from model.checkpoint import load_trained
     from model.field import MeshingSDF, ShapeField
-    from model.meshing import NARROWING_SAMPLES
-    from model.regional_field import RegionalField
+    from model.regional_field import SAMPLE_POINTS, RegionalField
     from sdfrender.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
@@ -118,7 +117,7 @@ def test_meshing_a_field_narrows_it_near_the_surface_and_gives_the_same_mesh(mon
     mesh, plain = extract_mesh(field.meshing_sdf("fp32", resolution), resolution), extract_mesh(whole, resolution)
     [(sample, sdf)] = narrowed
     # a refined block has a corner within 1.5 block diagonals of the surface, and every point within one of it
-    assert len(sample) == NARROWING_SAMPLES and np.abs(whole(sample)).max() < 2.5 * np.sqrt(3) * 4 * 2 / resolution
+    assert len(sample) == SAMPLE_POINTS and np.abs(whole(sample)).max() < 2.5 * np.sqrt(3) * 4 * 2 / resolution
     decoder = sdf.precise.whole_shape.model.network.decoder
     assert isinstance(sdf.precise, RegionalField) and sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
     assert mesh.ok and np.array_equal(mesh.faces, plain.faces) and np.abs(mesh.vertices - plain.vertices).max() < 1e-4
