@@ -146,7 +146,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                 evaluations.append(result.evaluations / pixels)
                 traced_hits.append(int(result.image.hit.sum()))
             start, together = time.perf_counter(), 0
-            for group in frame_groups(len(views)):
+            for group in frame_groups(list(range(len(views)))):
                 rays = [views[index][1:] for index in group]
                 together += trace_views(rays, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)[1]
             together_seconds.append((time.perf_counter() - start) / len(views))

@@ -83,7 +83,9 @@ def _summary(values: list[float]) -> dict[str, float]:
 
 def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig_name: str,
                        progress: bool) -> None:
-    """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image metrics."""
+    """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image
+    metrics. A shape's render is kept while its code, the network, the GT, rig and evaluator are the same
+    (:func:`~sdfrender.render.render_turntable` resumes)."""
     from model.checkpoint import load_trained
 
     from .experiment_shapes import reconstructed_field
@@ -97,23 +99,9 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
         if entry["status"] != "ok":
             continue
         out = layout.experiment / "eval" / "renders" / shape_id
-        code = layout.code(shape_id)
-        report = _finished_render(out, rig, evaluator, code)
-        if report is None:
-            report = render_turntable(rig, out, reconstructed_field(trained, code), dataset.mesh(shape_id), evaluator,
-                                      label=shape_id, progress=progress)
+        report = render_turntable(rig, out, reconstructed_field(trained, layout.code(shape_id)), dataset.mesh(shape_id),
+                                  evaluator, label=shape_id, progress=progress)
         entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
-
-
-def _finished_render(out: Path, rig, evaluator: str, code: Path) -> dict | None:
-    """The render report of an earlier run with the same rig and evaluator, newer than the shape's code."""
-    path = out / "render.json"
-    if not path.is_file():
-        return None
-    report = json.loads(path.read_text())
-    fresh = path.stat().st_mtime >= code.stat().st_mtime
-    same = report.get("rig") == rig.to_dict() and report.get("evaluator") == evaluator and report.get("image_metrics")
-    return report if fresh and same else None
 
 
 def _finite_or_none(value: float) -> float | None:

@@ -10,10 +10,19 @@ shows GT, neural and the normal error side by side; ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
 at a time, so a frame's neural seconds and evaluations are its group's share.
+
+A render resumes: ``render.json`` is rewritten after every group of frames,
+with the fingerprint of what was rendered (:func:`render_fingerprint`: rig,
+evaluator, label, network weights and code, GT mesh, sdfrender's version).
+A later run with the same fingerprint keeps the frames it lists and renders
+only the rest (and writes nothing where none is missing); with another
+fingerprint it renders every frame again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import sys
 import time
 import warnings
@@ -41,9 +50,9 @@ DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the 
 FRAMES_PER_TRACE = 4
 
 
-def frame_groups(count: int) -> list[list[int]]:
-    """Frames 0 .. count - 1 in the groups traced together, FRAMES_PER_TRACE at a time."""
-    return [list(range(first, min(first + FRAMES_PER_TRACE, count))) for first in range(0, count, FRAMES_PER_TRACE)]
+def frame_groups(frames: list[int]) -> list[list[int]]:
+    """``frames`` in the groups traced together, FRAMES_PER_TRACE at a time."""
+    return [frames[first:first + FRAMES_PER_TRACE] for first in range(0, len(frames), FRAMES_PER_TRACE)]
 
 
 @dataclass
@@ -115,9 +124,12 @@ class ShapeRenderer:
 
 
 def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
-    """Write one frame's EXRs and previews; return its image metrics (empty without both images)."""
+    """Write one frame's EXRs and previews in place of any in ``folder``; return its image metrics
+    (empty without both images)."""
     from .image_files import depth_preview, error_maps, normal_preview, shaded_preview, write_exr, write_png
 
+    for stale in [*folder.glob("*.exr"), *folder.glob("*.png")]:  # an earlier render's, e.g. of a GT left out now
+        stale.unlink()
     near, far = rig.depth_range()
     for name, image in (("neural", view.neural), ("gt", view.gt)):
         if image is None:
@@ -135,54 +147,120 @@ def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     return view_metrics(view.neural, view.gt)
 
 
-def turntable_frame(view: ViewRender, folder: Path) -> np.ndarray:
-    """GT | neural | normal error, side by side, from the PNGs just written."""
+TURNTABLE_IMAGES = ("gt_shaded", "neural_shaded", "normal_error")  # side by side in each GIF frame, where written
+
+
+def turntable_frame(folder: Path) -> np.ndarray:
+    """GT | neural | normal error, side by side, from a frame's PNGs."""
     import imageio.v3 as iio
 
-    names = [name for name in ("gt_shaded", "neural_shaded", "normal_error") if (folder / f"{name}.png").is_file()]
+    names = [name for name in TURNTABLE_IMAGES if (folder / f"{name}.png").is_file()]
     return np.concatenate([iio.imread(folder / f"{name}.png")[..., :3] for name in names], axis=1)
 
 
-def _grouped_views(renderer: ShapeRenderer, count: int):
-    """(frame, view) for frames 0 .. count - 1, traced in their frame_groups."""
-    for group in frame_groups(count):
-        yield from zip(group, renderer.views(group))
+def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smooth_gt: bool) -> str:
+    """A digest of everything a render's images depend on: the rig, evaluator, label and GT shading, the
+    field's tensors (network weights and the shape's code), the GT mesh (file bytes or arrays) and
+    sdfrender's version. Frames of an earlier run with the same fingerprint are kept."""
+    from . import __version__
+
+    digest = hashlib.sha256(json.dumps([rig.to_dict(), evaluator if field is not None else None, label, smooth_gt,
+                                        __version__]).encode())
+    if field is not None:
+        for name, tensor in sorted(field.export().items()):
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(tensor).tobytes())
+    if isinstance(gt_mesh, (str, Path)):
+        digest.update(Path(gt_mesh).read_bytes())
+    elif gt_mesh is not None:
+        for array in gt_mesh:
+            digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, dict]]:
+    """The ``render.json`` of an earlier render into ``out`` with this fingerprint (None where there is
+    none), and those of its frame records whose images are all on disk, by frame."""
+    path = out / "render.json"
+    try:
+        earlier = json.loads(path.read_text()) if path.is_file() else None
+    except ValueError:  # not JSON: rendered again
+        earlier = None
+    if not earlier or earlier.get("fingerprint") != fingerprint:
+        return None, {}
+    kept = {record["frame"]: record for record in earlier["frames"]
+            if all((out / "frames" / f"{record['frame']:03d}" / f"{name}.png").is_file() for name in record["images"])}
+    return earlier, kept
 
 
 def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
                      label: str = "", smooth_gt: bool = False, progress: bool = True, gt_source: str | None = None) -> dict:
-    """Render every frame of ``rig`` into ``out``; return (and write) ``render.json``. ``gt_mesh``: a mesh
-    file, or (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``)."""
+    """Render every frame of ``rig`` into ``out``, keeping the frames an interrupted run with the same
+    :func:`render_fingerprint` finished; return (and write) ``render.json``. ``gt_mesh``: a mesh file, or
+    (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``)."""
     from tqdm import tqdm
 
     from .image_files import write_gif
 
-    renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt)
-    frames, gif = [], []
-    bar = tqdm(total=rig.frames, desc=f"render {label}".strip(), unit="frame", disable=not progress, file=sys.stderr)
-    for frame, view in _grouped_views(renderer, rig.frames):
-        bar.update()
-        folder = out / "frames" / f"{frame:03d}"
-        metrics = write_view(folder, view, rig)
-        gif.append(turntable_frame(view, folder))
-        frames.append({"frame": frame, "camera_origin": list(rig.origin(frame)),
-                       "seconds_neural": round(view.seconds_neural, 4), "seconds_gt": round(view.seconds_gt, 4),
-                       "sdf_evaluations": view.evaluations,
-                       "neural_pixels_hit": int(view.neural.hit.sum()) if view.neural is not None else None,
-                       "gt_pixels_hit": int(view.gt.hit.sum()) if view.gt is not None else None, **metrics})
-    bar.close()
-    write_gif(out / "turntable.gif", gif)
-    if field is not None and not any(record["neural_pixels_hit"] for record in frames):
-        warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
-    scored = [record for record in frames if "silhouette_iou" in record]
+    fingerprint = render_fingerprint(rig, field, gt_mesh, evaluator, label, smooth_gt)
+    earlier, records = earlier_render(out, fingerprint)
+    missing = [frame for frame in range(rig.frames) if frame not in records]
+    if earlier and earlier["complete"] and not missing and (out / "turntable.gif").is_file():
+        return earlier  # finished: nothing is written again
     report = {
         "shape": label, "rig": rig.to_dict(), "evaluator": evaluator if field is not None else None,
         "gt_mesh": gt_source or (str(gt_mesh) if isinstance(gt_mesh, (str, Path)) else None),
-        "empty_space_grid": {"seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
-                             "occupied_fraction": renderer.grid.occupied_fraction,
-                             "value_error": renderer.grid.value_error} if renderer.grid else None,
-        "image_metrics": shape_metrics(scored) if scored else None,
-        "frames": frames,
+        "fingerprint": fingerprint, "empty_space_grid": earlier and earlier["empty_space_grid"], "complete": False,
     }
+    bar = tqdm(total=rig.frames, initial=rig.frames - len(missing), desc=f"render {label}".strip(), unit="frame",
+               disable=not progress, file=sys.stderr)
+    if missing:
+        renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt)
+        report["empty_space_grid"] = {
+            "seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
+            "occupied_fraction": renderer.grid.occupied_fraction, "value_error": renderer.grid.value_error,
+        } if renderer.grid else None
+    for group in frame_groups(missing):
+        for frame, view in zip(group, renderer.views(group)):
+            folder = out / "frames" / f"{frame:03d}"
+            records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))
+            bar.update()
+        _write_report(out, report, records)
+    bar.close()
+    _remove_frames_from(out, rig.frames)
+    write_gif(out / "turntable.gif", [turntable_frame(out / "frames" / f"{frame:03d}") for frame in range(rig.frames)])
+    if field is not None and not any(record["neural_pixels_hit"] for record in records.values()):
+        warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
+    report["complete"] = True
+    return _write_report(out, report, records)
+
+
+def _frame_record(rig: Rig, frame: int, view: ViewRender, folder: Path, metrics: dict[str, float]) -> dict:
+    """A frame's entry in ``render.json``: camera, timings, evaluations, pixels hit, the turntable
+    images in its ``folder``, image metrics."""
+    return {"frame": frame, "camera_origin": list(rig.origin(frame)),
+            "seconds_neural": round(view.seconds_neural, 4), "seconds_gt": round(view.seconds_gt, 4),
+            "sdf_evaluations": view.evaluations,
+            "neural_pixels_hit": int(view.neural.hit.sum()) if view.neural is not None else None,
+            "gt_pixels_hit": int(view.gt.hit.sum()) if view.gt is not None else None,
+            "images": [name for name in TURNTABLE_IMAGES if (folder / f"{name}.png").is_file()], **metrics}
+
+
+def _remove_frames_from(out: Path, count: int) -> None:
+    """The images of frames ``count`` and up, left by an earlier render of more frames into ``out``."""
+    for folder in (out / "frames").glob("[0-9][0-9][0-9]"):
+        if int(folder.name) >= count:
+            for image in [*folder.glob("*.exr"), *folder.glob("*.png")]:
+                image.unlink()
+            if not any(folder.iterdir()):
+                folder.rmdir()
+
+
+def _write_report(out: Path, report: dict, records: dict[int, dict]) -> dict:
+    """``report`` with the frames rendered so far, in order, and their image metrics, written to
+    ``render.json``."""
+    frames = [records[frame] for frame in sorted(records)]
+    scored = [record for record in frames if "silhouette_iou" in record]
+    report = {**report, "image_metrics": shape_metrics(scored) if scored else None, "frames": frames}
     write_json(out / "render.json", report)
     return report

@@ -440,8 +440,11 @@ def test_a_field_that_is_never_hit_gives_empty_images_and_a_warning(tmp_path):
     with torch.no_grad():
         field.model.network.decoder.layers[-1].bias.fill_(3.0)  # tanh(...) > 0 everywhere: no surface
     rig = replace(load_rig("turntable"), frames=2, resolution=32)
-    with pytest.warns(UserWarning, match="no surface"):
+    with pytest.warns(UserWarning) as warned:
         report = render_turntable(rig, tmp_path, field, None, "torch", progress=False)
+    assert [str(warning.message) for warning in warned] == [
+        "the SDF has no surface inside the unit sphere: neural images will be empty",
+        "the SDF: no frame hit the neural surface; its images are empty"]
     assert all(frame["neural_pixels_hit"] == 0 for frame in report["frames"])
     assert (tmp_path / "frames" / "001" / "neural_depth.exr").is_file()
 
@@ -587,3 +590,56 @@ def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, 
     monkeypatch.setattr(sdfrender.sdf_evaluators, "has_amx", lambda: amx)
     assert resolve_evaluator("auto") == expected
     assert resolve_evaluator("coopvec") == "coopvec"
+
+
+def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, monkeypatch):
+    """Frames an interrupted run finished are kept (not traced or written again); a finished render is
+    not prepared again; another shape into the same folder renders every frame again."""
+    import sdfrender.render
+    from sdfrender.experiment_shapes import load_shape
+    from sdfrender.shipped_default import shipped_experiment
+
+    bob, spot = (load_shape(shipped_experiment(), shape) for shape in ("cc0/bob", "cc0/spot"))
+    rig = load_rig("turntable").with_overrides(frames=6, resolution=32)
+    def render(out, field, gt_mesh, label, rig=rig):
+        return sdfrender.render.render_turntable(rig, out, field, gt_mesh, "torch", label=label, progress=False)
+
+    whole = render(tmp_path / "whole", bob.field, bob.gt_mesh, label="cc0/bob")
+
+    traced, views = [], sdfrender.render.ShapeRenderer.views
+
+    def interrupted_after_a_group(renderer, frames):
+        if traced:
+            raise KeyboardInterrupt
+        traced.append(frames)
+        return views(renderer, frames)
+
+    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", interrupted_after_a_group)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        render(out, bob.field, bob.gt_mesh, label="cc0/bob")
+    partial = json.loads((out / "render.json").read_text())
+    assert not partial["complete"] and [record["frame"] for record in partial["frames"]] == [0, 1, 2, 3]
+    written = {path: path.stat().st_mtime_ns for path in (out / "frames").rglob("*.*")}
+
+    traced.clear()
+    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
+    resumed = render(out, bob.field, bob.gt_mesh, label="cc0/bob")
+    assert traced == [[4, 5]] and resumed["complete"]
+    assert all(path.stat().st_mtime_ns == mtime for path, mtime in written.items())
+    assert resumed["image_metrics"] == whole["image_metrics"] and resumed["fingerprint"] == whole["fingerprint"]
+    assert resumed["empty_space_grid"]["sdf_evaluations"] == whole["empty_space_grid"]["sdf_evaluations"]
+
+    monkeypatch.setattr(sdfrender.render, "ShapeRenderer", None)  # a finished render builds and writes nothing
+    stamps = {path: path.stat().st_mtime_ns for path in out.rglob("*.*")}
+    assert render(out, bob.field, bob.gt_mesh, label="cc0/bob") == resumed
+    assert {path: path.stat().st_mtime_ns for path in out.rglob("*.*")} == stamps
+
+    monkeypatch.undo()
+    traced.clear()
+    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
+    other = render(out, spot.field, spot.gt_mesh, label="cc0/bob")  # the same label and rig, another field and GT
+    assert traced == [[0, 1, 2, 3], [4, 5]] and other["fingerprint"] != whole["fingerprint"]
+    fewer = render(out, spot.field, spot.gt_mesh, label="cc0/bob", rig=rig.with_overrides(frames=3))
+    assert [record["frame"] for record in fewer["frames"]] == [0, 1, 2]
+    assert sorted(path.name for path in (out / "frames").iterdir()) == ["000", "001", "002"]
