@@ -356,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="turntable renders of a neural SDF (Dr.Jit sphere tracing) beside its GT mesh (Mitsuba 3)",
         description="Per frame: depth and normal EXRs, PNG previews and error maps of the neural SDF and the "
         "ground-truth mesh seen through the same pixel-centre rays; a turntable GIF; render.json with timings "
-        "and image metrics. See README, 'sdfrender render'.",
+        "and image metrics. Resumable: a rerun with the same arguments keeps the frames already rendered. "
+        "See README, 'sdfrender render'.",
     )
     renderer.add_argument("--shape", help="shape id <class>/<id>: a training or reconstructed shape of the experiment")
     renderer.add_argument("--experiment", type=Path, help="experiment folder (default: the shipped default model)")

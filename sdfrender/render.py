@@ -11,7 +11,7 @@ records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
 at a time, so a frame's neural seconds and evaluations are its group's share.
 
-A render resumes: ``render.json`` is rewritten after every group of frames,
+A render resumes: ``render.json`` is rewritten after every frame,
 with the fingerprint of what was rendered (:func:`render_fingerprint`: rig,
 evaluator, label, network weights and code, GT mesh, sdfrender's version).
 A later run with the same fingerprint keeps the frames it lists and renders
@@ -224,8 +224,8 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
         for frame, view in zip(group, renderer.views(group)):
             folder = out / "frames" / f"{frame:03d}"
             records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))
+            _write_report(out, report, records)
             bar.update()
-        _write_report(out, report, records)
     bar.close()
     _remove_frames_from(out, rig.frames)
     write_gif(out / "turntable.gif", [turntable_frame(out / "frames" / f"{frame:03d}") for frame in range(rig.frames)])
