@@ -247,9 +247,9 @@ def _frame_record(rig: Rig, frame: int, view: ViewRender, folder: Path, metrics:
 
 
 def _remove_frames_from(out: Path, count: int) -> None:
-    """The images of frames ``count`` and up, left by an earlier render of more frames into ``out``."""
-    for folder in (out / "frames").glob("[0-9][0-9][0-9]"):
-        if int(folder.name) >= count:
+    """Remove the images of frames ``count`` and up, left by an earlier render of more frames into ``out``."""
+    for folder in (out / "frames").iterdir():
+        if folder.name.isdigit() and int(folder.name) >= count:
             for image in [*folder.glob("*.exr"), *folder.glob("*.png")]:
                 image.unlink()
             if not any(folder.iterdir()):
