@@ -186,7 +186,7 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
         earlier = json.loads(path.read_text()) if path.is_file() else None
     except ValueError:  # not JSON: rendered again
         earlier = None
-    if not earlier or earlier.get("fingerprint") != fingerprint:
+    if not isinstance(earlier, dict) or earlier.get("fingerprint") != fingerprint:
         return None, {}
     kept = {record["frame"]: record for record in earlier["frames"]
             if all((out / "frames" / f"{record['frame']:03d}" / f"{name}.png").is_file() for name in record["images"])}

@@ -643,3 +643,6 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
     fewer = render(out, spot.field, spot.gt_mesh, label="cc0/bob", rig=rig.with_overrides(frames=3))
     assert [record["frame"] for record in fewer["frames"]] == [0, 1, 2]
     assert sorted(path.name for path in (out / "frames").iterdir()) == ["000", "001", "002"]
+    for unusable in ("[]", "{not json"):  # rendered again
+        (out / "render.json").write_text(unusable)
+        assert render(out, spot.field, spot.gt_mesh, label="cc0/bob", rig=rig.with_overrides(frames=3))["complete"]
