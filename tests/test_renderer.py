@@ -594,55 +594,60 @@ def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, 
 
 def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, monkeypatch):
     """Frames an interrupted run finished are kept (not traced or written again); a finished render is
-    not prepared again; another shape into the same folder renders every frame again."""
+    neither prepared nor written again; another field and GT into the same folder render every frame
+    again, fewer frames remove the others' images, and an unusable render.json is rendered over."""
     import sdfrender.render
     from sdfrender.experiment_shapes import load_shape
     from sdfrender.shipped_default import shipped_experiment
 
     bob, spot = (load_shape(shipped_experiment(), shape) for shape in ("cc0/bob", "cc0/spot"))
-    rig = load_rig("turntable").with_overrides(frames=6, resolution=32)
-    def render(out, field, gt_mesh, label, rig=rig):
-        return sdfrender.render.render_turntable(rig, out, field, gt_mesh, "torch", label=label, progress=False)
+    six = load_rig("turntable").with_overrides(frames=6, resolution=32)
 
-    whole = render(tmp_path / "whole", bob.field, bob.gt_mesh, label="cc0/bob")
+    def render(out, shape, rig=six):
+        return sdfrender.render.render_turntable(rig, out, shape.field, shape.gt_mesh, "torch", label="cc0/bob",
+                                                 progress=False)
 
     traced, views = [], sdfrender.render.ShapeRenderer.views
+
+    def counted(renderer, frames):
+        traced.append(frames)
+        return views(renderer, frames)
 
     def interrupted_after_a_group(renderer, frames):
         if traced:
             raise KeyboardInterrupt
-        traced.append(frames)
-        return views(renderer, frames)
+        return counted(renderer, frames)
 
+    whole = render(tmp_path / "whole", bob)
     monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", interrupted_after_a_group)
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
-        render(out, bob.field, bob.gt_mesh, label="cc0/bob")
+        render(out, bob)
     partial = json.loads((out / "render.json").read_text())
     assert not partial["complete"] and [record["frame"] for record in partial["frames"]] == [0, 1, 2, 3]
     written = {path: path.stat().st_mtime_ns for path in (out / "frames").rglob("*.*")}
 
     traced.clear()
-    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
-    resumed = render(out, bob.field, bob.gt_mesh, label="cc0/bob")
+    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", counted)
+    resumed = render(out, bob)
     assert traced == [[4, 5]] and resumed["complete"]
     assert all(path.stat().st_mtime_ns == mtime for path, mtime in written.items())
     assert resumed["image_metrics"] == whole["image_metrics"] and resumed["fingerprint"] == whole["fingerprint"]
     assert resumed["empty_space_grid"]["sdf_evaluations"] == whole["empty_space_grid"]["sdf_evaluations"]
 
-    monkeypatch.setattr(sdfrender.render, "ShapeRenderer", None)  # a finished render builds and writes nothing
-    stamps = {path: path.stat().st_mtime_ns for path in out.rglob("*.*")}
-    assert render(out, bob.field, bob.gt_mesh, label="cc0/bob") == resumed
-    assert {path: path.stat().st_mtime_ns for path in out.rglob("*.*")} == stamps
+    with monkeypatch.context() as no_renderer:  # a finished render builds and writes nothing
+        no_renderer.setattr(sdfrender.render, "ShapeRenderer", None)
+        stamps = {path: path.stat().st_mtime_ns for path in out.rglob("*.*")}
+        assert render(out, bob) == resumed
+        assert {path: path.stat().st_mtime_ns for path in out.rglob("*.*")} == stamps
 
-    monkeypatch.undo()
     traced.clear()
-    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
-    other = render(out, spot.field, spot.gt_mesh, label="cc0/bob")  # the same label and rig, another field and GT
+    other = render(out, spot)  # the same label and rig, another field and GT
     assert traced == [[0, 1, 2, 3], [4, 5]] and other["fingerprint"] != whole["fingerprint"]
-    fewer = render(out, spot.field, spot.gt_mesh, label="cc0/bob", rig=rig.with_overrides(frames=3))
-    assert [record["frame"] for record in fewer["frames"]] == [0, 1, 2]
+    three = six.with_overrides(frames=3)
+    assert [record["frame"] for record in render(out, spot, three)["frames"]] == [0, 1, 2]
     assert sorted(path.name for path in (out / "frames").iterdir()) == ["000", "001", "002"]
-    for unusable in ("[]", "{not json"):  # rendered again
+    for unusable in ("[]", "{not json"):
         (out / "render.json").write_text(unusable)
-        assert render(out, spot.field, spot.gt_mesh, label="cc0/bob", rig=rig.with_overrides(frames=3))["complete"]
+        traced.clear()
+        assert render(out, spot, three)["complete"] and traced == [[0, 1, 2]]
