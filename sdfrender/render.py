@@ -180,7 +180,7 @@ def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smo
 
 def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, dict]]:
     """The ``render.json`` of an earlier render into ``out`` with this fingerprint (None where there is
-    none), and those of its frame records whose images are all on disk, by frame."""
+    none), and those of its frame records whose files are all on disk, by frame."""
     path = out / "render.json"
     try:
         earlier = json.loads(path.read_text()) if path.is_file() else None
@@ -189,7 +189,7 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
     if not isinstance(earlier, dict) or earlier.get("fingerprint") != fingerprint:
         return None, {}
     kept = {record["frame"]: record for record in earlier["frames"]
-            if all((out / "frames" / f"{record['frame']:03d}" / f"{name}.png").is_file() for name in record["images"])}
+            if all((out / "frames" / f"{record['frame']:03d}" / name).is_file() for name in record["files"])}
     return earlier, kept
 
 
@@ -236,14 +236,14 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
 
 
 def _frame_record(rig: Rig, frame: int, view: ViewRender, folder: Path, metrics: dict[str, float]) -> dict:
-    """A frame's entry in ``render.json``: camera, timings, evaluations, pixels hit, the turntable
-    images in its ``folder``, image metrics."""
+    """A frame's entry in ``render.json``: camera, timings, evaluations, pixels hit, the files written
+    in its ``folder``, image metrics."""
     return {"frame": frame, "camera_origin": list(rig.origin(frame)),
             "seconds_neural": round(view.seconds_neural, 4), "seconds_gt": round(view.seconds_gt, 4),
             "sdf_evaluations": view.evaluations,
             "neural_pixels_hit": int(view.neural.hit.sum()) if view.neural is not None else None,
             "gt_pixels_hit": int(view.gt.hit.sum()) if view.gt is not None else None,
-            "images": [name for name in TURNTABLE_IMAGES if (folder / f"{name}.png").is_file()], **metrics}
+            "files": sorted(path.name for path in folder.iterdir()), **metrics}
 
 
 def _remove_frames_from(out: Path, count: int) -> None:
