@@ -82,12 +82,13 @@ class ShapeField:
             parts.append(values[:part.shape[0]].float())
         return torch.cat(parts) if parts else points.new_zeros(0)
 
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
     def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
         """SDF of many points without gradients, in chunks."""
-        device = next(self.model.parameters()).device
-        with torch.no_grad(), parametrize.cached():  # weight norm computed once, not per chunk
-            values = self.in_chunks(torch.as_tensor(points, dtype=torch.float32, device=device), chunk)
-        return values.cpu().numpy()
+        return evaluate_in_chunks(self, points, chunk)
 
     def meshing_sdf(self, precision: str, resolution: int, exact_voxels: float = 2.0) -> "MeshingSDF":
         """A fast SDF for meshing at ``resolution`` (:class:`MeshingSDF`): the fp32 or bf16 inference
@@ -104,6 +105,14 @@ class ShapeField:
             for name in ("w1", "b1", "w2", "b2"):
                 tensors[f"code.{name}"] = getattr(codes, name)[self.shape_index]
         return {name: value.detach().cpu().numpy() for name, value in tensors.items()}
+
+
+def evaluate_in_chunks(field, points: np.ndarray, chunk: int) -> np.ndarray:
+    """(N,) SDF of (N, 3) numpy points through ``field.in_chunks`` on ``field.device``, without gradients
+    (a :class:`ShapeField` or a field narrowed region by region)."""
+    with torch.no_grad(), parametrize.cached():  # weight norm computed once, not per chunk
+        values = field.in_chunks(torch.as_tensor(points, dtype=torch.float32, device=field.device), chunk)
+    return values.cpu().numpy()
 
 
 def _folded_state(network: SDFNetwork) -> dict[str, torch.Tensor]:

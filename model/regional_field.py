@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .active_units import matmul_cost
-from .field import ShapeField
+from .field import ShapeField, evaluate_in_chunks
 
 CELLS = 2  # cells per axis: octants
 ROUTED_FROM = 8192  # batches of at least this many points are evaluated cell by cell
@@ -79,8 +79,11 @@ class RegionalField:
         unsorted[order] = torch.arange(len(order))
         return torch.cat(parts)[unsorted]
 
+    @property
+    def device(self) -> torch.device:
+        return self.whole_shape.device
+
     def evaluate(self, points: np.ndarray, chunk: int = 16384) -> np.ndarray:
         """SDF of many (N, 3) numpy points without gradients."""
-        with torch.no_grad():
-            return self.in_chunks(torch.as_tensor(points, dtype=torch.float32), chunk).numpy()
+        return evaluate_in_chunks(self, points, chunk)
 

@@ -128,8 +128,7 @@ def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     (empty without both images)."""
     from .image_files import depth_preview, error_maps, normal_preview, shaded_preview, write_exr, write_png
 
-    for stale in [*folder.glob("*.exr"), *folder.glob("*.png")]:  # an earlier render's, e.g. of a GT left out now
-        stale.unlink()
+    _remove_images(folder)  # an earlier render's, e.g. of a GT left out now
     near, far = rig.depth_range()
     for name, image in (("neural", view.neural), ("gt", view.gt)):
         if image is None:
@@ -147,14 +146,11 @@ def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     return view_metrics(view.neural, view.gt)
 
 
-TURNTABLE_IMAGES = ("gt_shaded", "neural_shaded", "normal_error")  # side by side in each GIF frame, where written
-
-
 def turntable_frame(folder: Path) -> np.ndarray:
     """GT | neural | normal error, side by side, from a frame's PNGs."""
     import imageio.v3 as iio
 
-    names = [name for name in TURNTABLE_IMAGES if (folder / f"{name}.png").is_file()]
+    names = [name for name in ("gt_shaded", "neural_shaded", "normal_error") if (folder / f"{name}.png").is_file()]
     return np.concatenate([iio.imread(folder / f"{name}.png")[..., :3] for name in names], axis=1)
 
 
@@ -250,10 +246,15 @@ def _remove_frames_from(out: Path, count: int) -> None:
     """Remove the images of frames ``count`` and up, left by an earlier render of more frames into ``out``."""
     for folder in (out / "frames").iterdir():
         if folder.name.isdigit() and int(folder.name) >= count:
-            for image in [*folder.glob("*.exr"), *folder.glob("*.png")]:
-                image.unlink()
+            _remove_images(folder)
             if not any(folder.iterdir()):
                 folder.rmdir()
+
+
+def _remove_images(folder: Path) -> None:
+    """Remove the EXRs and PNGs a render wrote into a frame's ``folder``."""
+    for image in [*folder.glob("*.exr"), *folder.glob("*.png")]:
+        image.unlink()
 
 
 def _write_report(out: Path, report: dict, records: dict[int, dict]) -> dict:
