@@ -5,9 +5,9 @@ split, in one run: DeepSDF's fit (800 iterations of 8000 samples) and
 coarse-to-fine marching cubes at --resolution, whose evaluations are
 compared with the (resolution + 1)^3 points of a dense grid. Meshing runs
 as `reconstruct` does (bf16 where the CPU has it, values near the surface
-in fp32; the points near the surface through copies narrowed to the hidden
-units active there, model.regional_field), in fp32 alone (narrowed too), and,
-as the baseline, through the whole fp32 network (each --repeats times, the
+in fp32, in runs of nearby points through the hidden units active in each,
+model.grouped_inference), in fp32 alone (grouped too), and, as the
+baseline, through the whole fp32 network (each --repeats times, the
 fastest counted); the largest distance between the first two meshes'
 vertices and the baseline's is printed (0 when they are the same mesh).
 
@@ -60,7 +60,7 @@ def main() -> None:
         field = ShapeField(fitted, 0)
         mixed_sdf = field.meshing_sdf(fit.precision, args.resolution)  # as reconstruct meshes
         fp32_sdf = field.meshing_sdf("fp32", args.resolution)
-        whole_sdf = field.for_inference(torch.float32).evaluate  # no narrowing
+        whole_sdf = field.for_inference(torch.float32).evaluate  # not grouped
         mesh, mesh_s = best_of(args.repeats, lambda: extract_mesh(mixed_sdf, args.resolution))
         fp32, fp32_s = best_of(args.repeats, lambda: extract_mesh(fp32_sdf, args.resolution))
         baseline, baseline_s = best_of(args.repeats, lambda: extract_mesh(whole_sdf, args.resolution))

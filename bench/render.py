@@ -9,13 +9,12 @@ first training shape, over --frames views of the turntable rig, in one run:
   empty-space skipping, a frame per trace and (as `sdfrender render` does)
   FRAMES_PER_TRACE frames per trace (mean ms per frame; the two alternate,
   twice, and the gain is against the mean of single frames); the grid's one-off
-  cost per shape (for the torch evaluators with narrowing their precise field to
-  the hidden units active near the surface, octant by octant, model.regional_field) is printed apart
-  and amortized over a 24-frame turntable;
+  cost per shape is printed apart and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Also the largest bf16-vs-fp32 SDF difference near the surface (what the
 tracer's precise band must exceed), and for the fp32 torch evaluator its
-frame's network arithmetic against this run's best fp32 GEMM rate (the least
+frame's network arithmetic (its grouped inference counts its multiply-adds,
+model.grouped_inference) against this run's best fp32 GEMM rate (the least
 time its matmuls can take here). Medians over frames.
 
     python bench/render.py EXP [EXP ...] [--frames 4] [--resolution 256] [--skip-coopvec]
@@ -39,7 +38,7 @@ from bench.train import gemm_peak  # noqa: E402
 from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
-from model.regional_field import RegionalField  # noqa: E402
+from model.grouped_inference import GroupedDecoder  # noqa: E402
 from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
@@ -84,15 +83,21 @@ def median_ms(seconds: list[float]) -> float:
     return 1000 * float(np.median(seconds))
 
 
-def arithmetic_bound(narrowed: RegionalField, evaluations: float, normals: float) -> str:
-    """A frame's network arithmetic, at most about: every point through the whole-shape copy (the octants'
-    copies cost less; the first layer, a few inputs per point, is left out) and a normal's backward pass
-    counted as much again; and the time this machine's matmuls take for it at their best rate."""
-    per_point = 2 * narrowed.whole_shape.model.network.decoder.matmul_cost
-    flop, rate = per_point * (evaluations + 2 * normals), gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
-    return (f"    (its network arithmetic: up to about {flop / 1e9:.0f} GFLOP per frame, {evaluations / 1e3:.1f}k evaluations "
-            f"and {normals / 1e3:.1f}k normals at {per_point / 1e6:.2f} MFLOP per point; at this run's best fp32 GEMM "
-            f"rate, 4096 x 512 x 512: {rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")
+def grouped_decoder(evaluator) -> GroupedDecoder | None:
+    """The grouped decoder of a torch evaluator's precise field, which counts its multiply-adds."""
+    field = getattr(evaluator, "precise_field", None)
+    decoder = field.model.network.decoder if field is not None else None
+    return decoder if isinstance(decoder, GroupedDecoder) else None
+
+
+def arithmetic_bound(decoder: GroupedDecoder, frames: int) -> str:
+    """A frame's network arithmetic, from the grouped decoder's count of its multiply-adds (forward passes,
+    and the normals' backward pass) over ``frames`` frames, and the time this machine's matmuls take for
+    it at their best rate."""
+    flop, rate = 2 * decoder.multiply_adds / frames, gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
+    return (f"    (its network arithmetic: about {flop / 1e9:.0f} GFLOP per frame, {decoder.multiply_adds / decoder.dense_multiply_adds:.2f} "
+            f"of the whole network's for the same points; at this run's best fp32 GEMM rate, 4096 x 512 x 512: "
+            f"{rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")
 
 
 def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) -> None:
@@ -137,14 +142,16 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         grid = prepare_for_tracing(evaluator)
         grid_seconds = time.perf_counter() - start
         trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
-        seconds, evaluations, together_seconds, traced_hits = [], [], [], []
+        seconds, evaluations, together_seconds = [], [], []
+        decoder = grouped_decoder(evaluator)
+        if decoder is not None:
+            decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
         for _ in range(2):  # one frame per trace and FRAMES_PER_TRACE per trace alternate, twice
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
-                traced_hits.append(int(result.image.hit.sum()))
             start, together = time.perf_counter(), 0
             for group in frame_groups(list(range(len(views)))):
                 rays = [views[index][1:] for index in group]
@@ -162,15 +169,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
-        narrowed = getattr(evaluator, "precise_field", None)
-        if isinstance(narrowed, RegionalField):
-            whole_shape, *own = [field.model.network.decoder.kept_units for field in narrowed.copies]
-            widths = [len(bias) for _, bias in narrowed.whole_shape.model.network.decoder.hidden_weights]
-            per_cell = np.mean(own, axis=0).round().astype(int).tolist() if own else "none"
-            print(f"    (its time includes narrowing the precise field to the units active near the surface: kept "
-                  f"{whole_shape} of {widths}; {len(own)} octants with their own, on average {per_cell})")
-            if evaluator.march_is_precise:
-                print(arithmetic_bound(narrowed, np.median(evaluations) * pixels, np.median(traced_hits)))
+        if decoder is not None and evaluator.march_is_precise:  # all its evaluations counted
+            print(arithmetic_bound(decoder, 4 * len(views)))
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)

@@ -81,11 +81,10 @@ class DeepSDFDecoder(nn.Module):
         return [x, *inputs] if index in self.latent_in else [x]
 
 
-def hidden_layer(joined: tuple[torch.Tensor, torch.Tensor, torch.Tensor], relu_dropout: ReluDropout,
-                 timed_as: tuple[int, int] | None = None) -> torch.Tensor:
+def hidden_layer(joined: tuple[torch.Tensor, torch.Tensor, torch.Tensor], relu_dropout: ReluDropout) -> torch.Tensor:
     """A hidden layer's output from its matmul's (inputs, weight, bias): fused where that is faster, as
-    timed for its weight's shape or for ``timed_as`` (a narrowed copy follows its whole layer's choice)."""
-    if _fuses_bias_and_relu(*joined, relu_dropout, timed_as):
+    timed for its weight's shape."""
+    if _fuses_bias_and_relu(*joined, relu_dropout):
         return _fused_linear_relu(*joined)  # its ReLU included
     return relu_dropout(linear(*joined))
 
@@ -94,8 +93,7 @@ def hidden_layer(joined: tuple[torch.Tensor, torch.Tensor, torch.Tensor], relu_d
 _LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
 
-def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu_dropout: ReluDropout,
-                         timed_as: tuple[int, int] | None = None) -> bool:
+def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu_dropout: ReluDropout) -> bool:
     """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no weight needs a gradient,
     no dropout, one bias for all points) in bf16 where the CPU computes it natively, where it made SDF
     calls 1.17-1.27x faster with the same values (elsewhere oneDNN has no such call: bf16 takes the
@@ -104,7 +102,7 @@ def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch
     return (_LINEAR_POINTWISE is not None and inputs.device.type == "cpu" and inputs.dtype == weight.dtype
             and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and weight.requires_grad)
             and not torch.is_autocast_enabled("cpu") and bias.shape[:-1].numel() == 1
-            and (_native_bf16() if inputs.dtype == torch.bfloat16 else _fused_is_faster(inputs.dtype, timed_as or tuple(weight.shape))))
+            and (_native_bf16() if inputs.dtype == torch.bfloat16 else _fused_is_faster(inputs.dtype, tuple(weight.shape))))
 
 
 def bf16_units() -> list[str]:

@@ -11,11 +11,10 @@ points evaluated) only where every corner is within the block diagonal (times
 too). A true SDF is 1-Lipschitz, so in every other block the farthest
 corner's ball, or the balls of all corners, cover the block, which gets their
 sign: the mesh is the one a dense evaluation would give (tested), at a
-fraction of the cost. An SDF with a ``narrowed_near(points)`` method (a
-field's :meth:`~model.field.ShapeField.meshing_sdf`) is narrowed to the
-hidden units active at a sample of the points to refine before it
-evaluates them (:mod:`model.regional_field`: the same values up to
-rounding, fewer multiply-adds).
+fraction of the cost. A field's :meth:`~model.field.ShapeField.meshing_sdf`
+evaluates in runs of nearby points through the hidden units active in each
+(:mod:`model.grouped_inference`: the same values up to rounding, fewer
+multiply-adds).
 """
 
 from __future__ import annotations
@@ -114,11 +113,6 @@ def _coarse_to_fine_volume(sdf: SDFFunction, axis: np.ndarray, block: int, safet
     volume = np.pad(_cells(sign, block), ((0, 1), (0, 1), (0, 1)), mode="edge").astype(np.float32) * np.float32(safety * diagonal)
     evaluate = block_corners(_cells(refine, block))  # every grid point of the blocks to refine
     points = axis[np.argwhere(evaluate)].astype(np.float32)
-    if hasattr(sdf, "narrowed_near") and len(points):  # a field that can leave out the units unused there
-        from .regional_field import SAMPLE_POINTS
-
-        sample = np.random.default_rng(0).permutation(len(points))[:SAMPLE_POINTS]
-        sdf = sdf.narrowed_near(points[sample])
     volume[evaluate] = _evaluate(sdf, points)
     return volume, coarse_evaluations + len(points)
 

@@ -90,15 +90,6 @@ class EmptySpaceGrid:
             evaluations += len(near)
         return cls(found.may_hold_surface, found.corners, evaluations, value_error)
 
-    def points_near_surface(self, count: int, seed: int = 0) -> np.ndarray:
-        """(count, 3) float32 points spread uniformly (seeded) over the blocks that may hold surface;
-        (0, 3) if there are none."""
-        rng = np.random.default_rng(seed)
-        if len(self.surface_blocks) == 0:
-            return np.zeros((0, 3), np.float32)
-        blocks = self.surface_blocks[rng.integers(len(self.surface_blocks), size=count)]
-        return ((blocks + rng.random((count, 3))) * self.size - 1.0).astype(np.float32)
-
     def _block(self, points):
         import mitsuba as mi
 

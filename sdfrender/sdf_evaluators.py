@@ -10,10 +10,9 @@ hits and computes normals with ``precise=True``.
   (:mod:`sdfrender.coopvec_network`), no torch at render time.
 - ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
-  Once the empty-space grid is built (:func:`prepare_for_tracing`), its
-  precise field leaves out the hidden units inactive in the grid's blocks
-  that may hold surface, octant by octant (:mod:`model.regional_field`; the
-  same values up to rounding).
+  Its fp32 field evaluates each call's points in Morton order, each run of
+  them through only the hidden units active somewhere in it
+  (:mod:`model.grouped_inference`; the same values up to rounding).
 - ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX where the CPU has it),
   with fp32 refinement and normals; it measures its largest bf16 error near
   the surface (``march_error``), which widens the tracer's precise band if need be.
@@ -83,7 +82,7 @@ class TorchEvaluator:
     def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096, portable: bool = False):
         """``portable``: the empty-space grid from the fp32 field on every CPU (``grid_field``)."""
         self.chunk, self.portable = chunk, portable
-        self.precise_field = field.for_inference(torch.float32)
+        self.precise_field = field.for_inference(torch.float32, grouped=True)
         self.march_bf16 = march_precision == "bf16"
         self.march_field = field.for_inference(torch.bfloat16) if self.march_bf16 else self.precise_field
         self._field = field
@@ -115,19 +114,6 @@ class TorchEvaluator:
         (None where the two are the same)."""
         precise = None if self.grid_field is self.precise_field else functools.partial(self.precise_field.evaluate, chunk=self.chunk)
         return functools.partial(self.grid_field.evaluate, chunk=self.chunk), precise
-
-    def narrow_to(self, points: np.ndarray) -> None:
-        """Evaluate precisely (and march, in fp32) through copies of the field that leave out the hidden
-        units inactive at these (M, 3) points: one for the whole shape, and one per octant where that is
-        narrower enough (:mod:`model.regional_field`); the same values up to rounding. 4-frame traces
-        1.14-1.15x faster with the whole shape's copy alone, and with the octants' 1.10-1.13x again on the
-        shipped model, 1.02x on the paper-size airplane (bench/HISTORY.md)."""
-        from model.regional_field import RegionalField
-
-        narrowed = RegionalField(self._field, points)
-        if self.march_field is self.precise_field:
-            self.march_field = narrowed
-        self.precise_field = narrowed
 
     def __call__(self, points, precise: bool = True):
         import mitsuba as mi
@@ -202,20 +188,13 @@ def make_evaluator(name: str, field, portable: bool = False):
 
 def prepare_for_tracing(evaluator):
     """The :class:`~sdfrender.empty_space.EmptySpaceGrid` of an evaluator's field: from its ``grid_sdfs``
-    where it has them (the torch evaluators), else from its marching values. A torch evaluator then
-    narrows its precise field to the hidden units active in the grid's blocks that may hold surface,
-    where the tracer evaluates (:meth:`TorchEvaluator.narrow_to`)."""
+    where it has them (the torch evaluators), else from its marching values."""
     from .empty_space import EmptySpaceGrid
 
     if not hasattr(evaluator, "grid_sdfs"):
         return EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
     sdf, precise = evaluator.grid_sdfs()
-    grid = EmptySpaceGrid.from_sdf(sdf, precise_sdf=precise)
-    if len(grid.surface_blocks):
-        from model.regional_field import SAMPLE_POINTS
-
-        evaluator.narrow_to(grid.points_near_surface(SAMPLE_POINTS))
-    return grid
+    return EmptySpaceGrid.from_sdf(sdf, precise_sdf=precise)
 
 
 def evaluate_numpy(evaluator, points: np.ndarray, precise: bool = True) -> np.ndarray:

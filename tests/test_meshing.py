@@ -98,28 +98,23 @@ def test_no_surface_is_a_result_not_a_crash():
     assert extract_mesh(lambda p: np.full(len(p), np.nan), 32).status == "no_surface"
 
 
-def test_meshing_a_field_narrows_it_near_the_surface_and_gives_the_same_mesh(monkeypatch):
-    """The points to refine go through copies narrowed to the units active at a sample of them (fewer
-    multiply-adds); the mesh is the whole network's up to rounding."""
+def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
+    """Meshing's fp32 field evaluates in runs of nearby points through the units active in each (fewer
+    multiply-adds, model.grouped_inference); the mesh is the whole network's up to rounding."""
     import torch
 
     from model.checkpoint import load_trained
-    from model.field import MeshingSDF, ShapeField
-    from model.regional_field import SAMPLE_POINTS, RegionalField
+    from model.field import ShapeField
+    from model.grouped_inference import GroupedDecoder
     from sdfrender.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 128
-    whole = field.for_inference(torch.float32).evaluate
-    narrowed = []
-    narrowed_near = MeshingSDF.narrowed_near
-    monkeypatch.setattr(MeshingSDF, "narrowed_near", lambda self, points: narrowed.append((points, narrowed_near(self, points))) or narrowed[-1][1])
-    mesh, plain = extract_mesh(field.meshing_sdf("fp32", resolution), resolution), extract_mesh(whole, resolution)
-    [(sample, sdf)] = narrowed
-    # a refined block has a corner within 1.5 block diagonals of the surface, and every point within one of it
-    assert len(sample) == SAMPLE_POINTS and np.abs(whole(sample)).max() < 2.5 * np.sqrt(3) * 4 * 2 / resolution
-    decoder = sdf.precise.whole_shape.model.network.decoder
-    assert isinstance(sdf.precise, RegionalField) and sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
+    sdf = field.meshing_sdf("fp32", resolution)
+    decoder = sdf.precise.model.network.decoder
+    assert isinstance(decoder, GroupedDecoder)
+    mesh, plain = extract_mesh(sdf, resolution), extract_mesh(field.for_inference(torch.float32).evaluate, resolution)
+    assert decoder.multiply_adds < 0.8 * decoder.dense_multiply_adds
     assert mesh.ok and np.array_equal(mesh.faces, plain.faces) and np.abs(mesh.vertices - plain.vertices).max() < 1e-4
 
 

@@ -85,24 +85,22 @@ def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot
         assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
 
 
-def test_narrowing_the_torch_evaluator_to_its_grid_changes_no_image(spot, renders):
-    """The renderer narrows the torch evaluator's precise field to the hidden units active in the grid's
-    surface blocks, octant by octant (model.regional_field); traced with the whole field on the same
-    grid, the images agree up to the rounding that moves where refinement stops."""
-    from model.regional_field import RegionalField
-    from sdfrender.sdf_evaluators import make_evaluator
+def test_grouped_inference_in_the_torch_evaluator_changes_no_image(spot, renders):
+    """The torch evaluator's fp32 field evaluates each call's points in runs of nearby points through the
+    units active in each (model.grouped_inference); traced with the whole field on the same grid, the
+    images agree up to the rounding that moves where refinement stops."""
+    import torch
+
+    from model.grouped_inference import GroupedDecoder
 
     rig = load_rig("turntable")
     renderer = ShapeRenderer(rig, spot, evaluator="torch")
-    narrowed = renderer.evaluator.precise_field
-    assert isinstance(narrowed, RegionalField)
-    assert len(narrowed.copies) > 1  # the whole shape's and some octants' own
-    for field in narrowed.copies:
-        decoder = field.model.network.decoder
-        assert sum(decoder.kept_units) < sum(len(bias) for _, bias in decoder.hidden_weights)
-    renderer.evaluator = make_evaluator("torch", spot)  # the whole field, the same grid
-    for narrowed, frame in zip(renders["torch"], FRAMES):
+    decoder = renderer.evaluator.precise_field.model.network.decoder
+    assert isinstance(decoder, GroupedDecoder) and renderer.evaluator.march_field is renderer.evaluator.precise_field
+    renderer.evaluator.precise_field = renderer.evaluator.march_field = spot.for_inference(torch.float32)  # the whole field
+    for grouped, frame in zip(renders["torch"], FRAMES):
         whole = renderer.view(frame).neural
-        assert np.array_equal(whole.hit, narrowed.hit)
-        assert np.abs(whole.depth - narrowed.depth).max() < 1e-4
-        assert np.percentile(normal_angles_deg(whole.normals[whole.hit], narrowed.normals[whole.hit]), 99.9) < 0.1
+        assert np.array_equal(whole.hit, grouped.hit)
+        assert np.abs(whole.depth - grouped.depth).max() < 1e-4
+        assert np.percentile(normal_angles_deg(whole.normals[whole.hit], grouped.normals[whole.hit]), 99.9) < 0.1
+    assert decoder.multiply_adds < 0.8 * decoder.dense_multiply_adds

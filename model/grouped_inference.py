@@ -1,0 +1,110 @@
+"""Inference in runs of nearby points, each layer multiplying only the units active somewhere in the run.
+
+A point near a trained DeepSDF's surface activates about 40% of each hidden
+layer's units (their ReLU input above zero), and points close to one another
+activate mostly the same ones: over the points a paper-size DeepSDF (8 x 512)
+evaluates in a rendered frame, sorted in Morton order, the units active
+somewhere in a run of 512 consecutive points cost 0.56 of the dense matmuls
+(runs of 1024: 0.61, 4096: 0.70; bench/HISTORY.md). A unit inactive at every
+point of a run outputs zeros there, so the next layer's matmul leaves its
+column out. Which units are active is read from each layer's own output, so
+nothing is sampled in advance and nothing has to be checked: the values are
+the whole decoder's up to rounding (the same non-zero products, summed in
+another blocking), wherever the points are.
+
+Activations run transposed, units x points, so a run's active units are
+rows of its activations and of the transposed weights (gathered as whole
+rows). A :class:`GroupedDecoder` evaluates the points in the order given;
+:class:`model.field.ShapeField` sorts them in Morton order first
+(:func:`morton_order`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .decoder import DeepSDFDecoder
+
+RUN_MULTIPLY_ADDS = 2**27  # points per run: about this many multiply-adds in a dense hidden layer of the run
+# (512 points at width 512, 2048 at 256): shorter runs leave out more units, but each costs about ten
+# small calls per layer (bench/HISTORY.md)
+MORTON_BITS = 10  # bits per axis of the Morton code that orders points over [-1, 1]^3
+
+
+class GroupedDecoder(nn.Module):
+    def __init__(self, decoder: DeepSDFDecoder):
+        """``decoder``: an fp32 inference copy (eval mode, no dropout)."""
+        super().__init__()
+        if decoder.training or decoder.relu_dropout.output_scale != 1.0:
+            raise ValueError("grouped inference needs an inference copy of the decoder (eval mode, no dropout)")
+        self.latent_in = decoder.latent_in
+        self.run_length = max(64, RUN_MULTIPLY_ADDS // max(len(layer.bias) for layer in decoder.layers) ** 2)
+        # the matmuls' multiply-adds so far, forward and (where the points need a gradient) backward,
+        # and the whole decoder's for the same points
+        self.multiply_adds, self.dense_multiply_adds = 0, 0
+        self.weights = []  # per layer: the transposed columns reading the previous layer, those reading the input, bias
+        previous = 0
+        for index, layer in enumerate(decoder.layers):
+            weight = layer.weight.detach()
+            reads_previous = 0 if index == 0 else previous
+            self.weights.append((weight[:, :reads_previous].t().contiguous(), weight[:, reads_previous:], layer.bias.detach()))
+            previous = weight.shape[0]
+
+    def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
+        """The input's parts (each (1, 1 or P, width)) -> sdf (1, P), as :class:`DeepSDFDecoder`, one run of
+        ``run_length`` consecutive points at a time."""
+        points = max(part.shape[-2] for part in inputs)
+        if any(part.shape[0] != 1 for part in inputs):
+            raise ValueError("grouped inference evaluates one shape at a time")
+        varying = torch.cat([part[0].t() for part in inputs if part.shape[-2] == points])  # (features, P)
+        readers = {index: self._input_terms(index, inputs, points) for index in range(len(self.weights))
+                   if index == 0 or index in self.latent_in}
+        runs = [self._run(varying[:, start:start + self.run_length], readers) for start in range(0, points, self.run_length)]
+        return torch.cat(runs)[None]
+
+    def _input_terms(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Layer ``index``'s transposed weight rows for the input's parts given per point, and its bias (out, 1)
+        with the parts given once per shape (a global code) multiplied in."""
+        _, weight, bias = self.weights[index]
+        columns = weight.split([part.shape[-1] for part in inputs], dim=1)
+        bias = bias + sum((part[0, 0] @ part_weight.t() for part, part_weight in zip(inputs, columns) if part.shape[-2] < points),
+                          torch.zeros_like(bias))
+        varying = torch.cat([part_weight for part, part_weight in zip(inputs, columns) if part.shape[-2] == points], dim=1)
+        return varying.t().contiguous(), bias[:, None]
+
+    def _run(self, varying: torch.Tensor, readers: dict) -> torch.Tensor:
+        """SDF (n,) of one run: ``varying``, its points' input parts (features, n)."""
+        x, points = None, varying.shape[1]
+        passes = 2 if varying.requires_grad else 1  # the backward pass multiplies the same units again
+        for index, (previous_weight, _, bias) in enumerate(self.weights):
+            rows, weight_rows = [], []
+            if index > 0:
+                active = (x.detach().amax(dim=1) > 0).nonzero()[:, 0]  # units active at some point of the run
+                rows.append(x.index_select(0, active))
+                weight_rows.append(previous_weight.index_select(0, active))
+            if index in readers:
+                input_weight, bias = readers[index]
+                rows.append(varying)
+                weight_rows.append(input_weight)
+            else:
+                bias = bias[:, None]
+            weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
+            dense_rows = len(previous_weight) + (len(readers[index][0]) if index in readers else 0)
+            self.multiply_adds += passes * weight_rows.numel() * points
+            self.dense_multiply_adds += passes * dense_rows * weight_rows.shape[1] * points
+            x = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
+            if index < len(self.weights) - 1:
+                x = torch.relu_(x)
+        return torch.tanh(x[0])
+
+
+def morton_order(points: torch.Tensor) -> torch.Tensor:
+    """The permutation that sorts (N, 3) points in [-1, 1]^3 (outside: clipped) by their Morton (Z-order)
+    code, so that runs of consecutive points are compact in space."""
+    cells = ((points.detach() + 1) * 2 ** (MORTON_BITS - 1)).long().clamp(0, 2**MORTON_BITS - 1)
+    code = torch.zeros(len(points), dtype=torch.long, device=points.device)
+    for bit in range(MORTON_BITS):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> bit) & 1) << (3 * bit + 2 - axis)
+    return code.argsort()

@@ -1,0 +1,75 @@
+"""Inference in runs of nearby points through the units active in each (model.grouped_inference)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.field import ShapeField
+from model.grouped_inference import GroupedDecoder, morton_order
+from tests.test_model_networks import VARIANTS, build
+
+
+def grouped_and_whole(variant: str, hidden=(128,) * 4) -> tuple[ShapeField, ShapeField]:
+    field = ShapeField(build(variant, hidden=hidden), 1)
+    return field.for_inference(torch.float32, grouped=True), field.for_inference(torch.float32)
+
+
+def in_ball(count: int, seed: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(count, 3, generator=generator) * 2 - 1
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant):
+    """For every variant, over runs that each leave units out: the SDF and its gradient up to rounding."""
+    grouped, whole = grouped_and_whole(variant)
+    decoder = grouped.model.network.decoder
+    assert isinstance(decoder, GroupedDecoder)
+    decoder.run_length = 64  # many runs over these points
+    points = in_ball(3000, seed=2)
+    values = []
+    for field in (whole, grouped):
+        batch = points.clone().requires_grad_(True)
+        sdf = field.in_chunks(batch, 1024)
+        sdf.square().sum().backward()
+        values.append((sdf.detach(), batch.grad))
+    (sdf_whole, grad_whole), (sdf_grouped, grad_grouped) = values
+    assert torch.allclose(sdf_grouped, sdf_whole, atol=1e-6)
+    assert torch.allclose(grad_grouped, grad_whole, rtol=1e-4, atol=1e-6)
+    assert decoder.multiply_adds < decoder.dense_multiply_adds  # some units left out (forward passes: both counted alike)
+
+
+def test_nearby_runs_leave_out_more_units_than_scattered_ones():
+    """Sorted in Morton order, a run's points are close together, activate fewer units between them, and
+    cost fewer multiply-adds than the same runs of the points in a random order; the values agree."""
+    grouped, _ = grouped_and_whole("deepsdf", hidden=(256,) * 4)
+    decoder = grouped.model.network.decoder
+    decoder.run_length = 256
+    points = in_ball(8192, seed=3)
+    costs = []
+    with torch.no_grad():
+        for call in (lambda: grouped.in_chunks(points, 8192), lambda: grouped(points)):  # sorted; as given
+            decoder.multiply_adds = decoder.dense_multiply_adds = 0
+            values = call()
+            costs.append(decoder.multiply_adds / decoder.dense_multiply_adds)
+            assert torch.allclose(values, grouped_and_whole("deepsdf", hidden=(256,) * 4)[1](points), atol=1e-6)
+    assert costs[0] < 0.9 * costs[1] < 0.9
+
+
+def test_morton_order_puts_neighbours_next_to_each_other():
+    points = in_ball(4096, seed=4)
+    order = morton_order(points)
+    assert torch.equal(order.sort().values, torch.arange(4096))
+    steps = (points[order][1:] - points[order][:-1]).norm(dim=1)
+    assert steps.median() < 0.25 * (points[1:] - points[:-1]).norm(dim=1).median()
+    cells = ((points[order] + 1) * 2).long().clamp(0, 3)  # the 4^3 grid's cells come one after another
+    cell = (cells[:, 0] * 4 + cells[:, 1]) * 4 + cells[:, 2]
+    assert int((cell[1:] != cell[:-1]).sum()) == len(cell.unique()) - 1
+
+
+def test_only_an_fp32_inference_copy_on_the_cpu_is_grouped():
+    field = ShapeField(build("deepsdf", hidden=(64,) * 4), 0)
+    assert not isinstance(field.for_inference(torch.bfloat16, grouped=True).model.network.decoder, GroupedDecoder)
+    with pytest.raises(ValueError, match="inference copy"):
+        GroupedDecoder(field.model.network.decoder.train())
