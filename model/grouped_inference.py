@@ -80,7 +80,7 @@ class GroupedDecoder(nn.Module):
         for index, (previous_weight, _, bias) in enumerate(self.weights):
             rows, weight_rows = [], []
             if index > 0:
-                active = (x.detach().amax(dim=1) > 0).nonzero()[:, 0]  # units active at some point of the run
+                active = x.detach().any(dim=1).nonzero()[:, 0]  # units active (or NaN) at some point of the run
                 rows.append(x.index_select(0, active))
                 weight_rows.append(previous_weight.index_select(0, active))
             if index in readers:

@@ -68,6 +68,16 @@ def test_morton_order_puts_neighbours_next_to_each_other():
     assert int((cell[1:] != cell[:-1]).sum()) == len(cell.unique()) - 1
 
 
+def test_a_point_that_is_not_a_number_gives_not_a_number():
+    """As through the whole network: a NaN's units are not left out as inactive."""
+    grouped, _ = grouped_and_whole("deepsdf")
+    points = in_ball(100, seed=5)
+    points[7] = float("nan")
+    with torch.no_grad():
+        values = grouped.in_chunks(points, 4096)
+    assert values[7].isnan() and values.isnan().sum() == 1
+
+
 def test_only_an_fp32_inference_copy_on_the_cpu_is_grouped():
     field = ShapeField(build("deepsdf", hidden=(64,) * 4), 0)
     assert not isinstance(field.for_inference(torch.bfloat16, grouped=True).model.network.decoder, GroupedDecoder)
