@@ -146,7 +146,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         decoder = grouped_decoder(evaluator)
         if decoder is not None:
             decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
-        for _ in range(2):  # one frame per trace and FRAMES_PER_TRACE per trace alternate, twice
+        rounds = 2
+        for _ in range(rounds):  # one frame per trace and FRAMES_PER_TRACE per trace alternate
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
@@ -170,7 +171,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
         if decoder is not None and evaluator.march_is_precise:  # all its evaluations counted
-            print(arithmetic_bound(decoder, 4 * len(views)))
+            print(arithmetic_bound(decoder, rounds * 2 * len(views)))  # each round traces every view twice
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)

@@ -63,7 +63,8 @@ class ShapeField:
         bf16 ones may differ by a rounding step between batch sizes, and grouped ones (sorted first) by
         rounding between batches."""
         multiple = BF16_BATCH_MULTIPLE if self.dtype == torch.bfloat16 else 1
-        grouped = isinstance(self.model.network.decoder, GroupedDecoder)
+        decoder = self.model.network.decoder
+        grouped = isinstance(decoder, GroupedDecoder) and points.shape[0] > decoder.run_length  # else one run: any order
         if grouped:
             order = morton_order(points)
             points = points[order]

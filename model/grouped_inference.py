@@ -43,12 +43,12 @@ class GroupedDecoder(nn.Module):
         # the matmuls' multiply-adds so far, forward and (where the points need a gradient) backward,
         # and the whole decoder's for the same points
         self.multiply_adds, self.dense_multiply_adds = 0, 0
-        self.weights = []  # per layer: the transposed columns reading the previous layer, those reading the input, bias
+        self.weights = []  # per layer: the transposed columns reading the previous layer, those reading the input, bias (out, 1)
         previous = 0
         for index, layer in enumerate(decoder.layers):
             weight = layer.weight.detach()
             reads_previous = 0 if index == 0 else previous
-            self.weights.append((weight[:, :reads_previous].t().contiguous(), weight[:, reads_previous:], layer.bias.detach()))
+            self.weights.append((weight[:, :reads_previous].t().contiguous(), weight[:, reads_previous:], layer.bias.detach()[:, None]))
             previous = weight.shape[0]
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
@@ -68,10 +68,9 @@ class GroupedDecoder(nn.Module):
         with the parts given once per shape (a global code) multiplied in."""
         _, weight, bias = self.weights[index]
         columns = weight.split([part.shape[-1] for part in inputs], dim=1)
-        bias = bias + sum((part[0, 0] @ part_weight.t() for part, part_weight in zip(inputs, columns) if part.shape[-2] < points),
-                          torch.zeros_like(bias))
+        shared = [part[0, 0] @ part_weight.t() for part, part_weight in zip(inputs, columns) if part.shape[-2] < points]
         varying = torch.cat([part_weight for part, part_weight in zip(inputs, columns) if part.shape[-2] == points], dim=1)
-        return varying.t().contiguous(), bias[:, None]
+        return varying.t().contiguous(), bias + sum(shared, torch.zeros_like(bias[:, 0]))[:, None]
 
     def _run(self, varying: torch.Tensor, readers: dict) -> torch.Tensor:
         """SDF (n,) of one run: ``varying``, its points' input parts (features, n)."""
@@ -87,8 +86,6 @@ class GroupedDecoder(nn.Module):
                 input_weight, bias = readers[index]
                 rows.append(varying)
                 weight_rows.append(input_weight)
-            else:
-                bias = bias[:, None]
             weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
             dense_rows = len(previous_weight) + (len(readers[index][0]) if index in readers else 0)
             self.multiply_adds += passes * weight_rows.numel() * points

@@ -146,6 +146,11 @@ def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     return view_metrics(view.neural, view.gt)
 
 
+def frame_folder(out: Path, frame: int) -> Path:
+    """Where a render into ``out`` writes frame ``frame``'s images."""
+    return out / "frames" / f"{frame:03d}"
+
+
 def turntable_frame(folder: Path) -> np.ndarray:
     """GT | neural | normal error, side by side, from a frame's PNGs."""
     import imageio.v3 as iio
@@ -185,7 +190,7 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
     if not isinstance(earlier, dict) or earlier.get("fingerprint") != fingerprint:
         return None, {}
     kept = {record["frame"]: record for record in earlier["frames"]
-            if all((out / "frames" / f"{record['frame']:03d}" / name).is_file() for name in record["files"])}
+            if all((frame_folder(out, record["frame"]) / name).is_file() for name in record["files"])}
     return earlier, kept
 
 
@@ -218,13 +223,13 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
         } if renderer.grid else None
     for group in frame_groups(missing):
         for frame, view in zip(group, renderer.views(group)):
-            folder = out / "frames" / f"{frame:03d}"
+            folder = frame_folder(out, frame)
             records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))
             _write_report(out, report, records)
             bar.update()
     bar.close()
     _remove_frames_from(out, rig.frames)
-    write_gif(out / "turntable.gif", [turntable_frame(out / "frames" / f"{frame:03d}") for frame in range(rig.frames)])
+    write_gif(out / "turntable.gif", [turntable_frame(frame_folder(out, frame)) for frame in range(rig.frames)])
     if field is not None and not any(record["neural_pixels_hit"] for record in records.values()):
         warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
     report["complete"] = True

@@ -43,17 +43,18 @@ def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant):
 def test_nearby_runs_leave_out_more_units_than_scattered_ones():
     """Sorted in Morton order, a run's points are close together, activate fewer units between them, and
     cost fewer multiply-adds than the same runs of the points in a random order; the values agree."""
-    grouped, _ = grouped_and_whole("deepsdf", hidden=(256,) * 4)
+    grouped, whole = grouped_and_whole("deepsdf", hidden=(256,) * 4)
     decoder = grouped.model.network.decoder
     decoder.run_length = 256
     points = in_ball(8192, seed=3)
     costs = []
     with torch.no_grad():
+        exact = whole(points)
         for call in (lambda: grouped.in_chunks(points, 8192), lambda: grouped(points)):  # sorted; as given
             decoder.multiply_adds = decoder.dense_multiply_adds = 0
             values = call()
             costs.append(decoder.multiply_adds / decoder.dense_multiply_adds)
-            assert torch.allclose(values, grouped_and_whole("deepsdf", hidden=(256,) * 4)[1](points), atol=1e-6)
+            assert torch.allclose(values, exact, atol=1e-6)
     assert costs[0] < 0.9 * costs[1] < 0.9
 
 
