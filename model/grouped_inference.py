@@ -53,14 +53,19 @@ class GroupedDecoder(nn.Module):
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
         """The input's parts (each (1, 1 or P, width)) -> sdf (1, P), as :class:`DeepSDFDecoder`, one run of
-        ``run_length`` consecutive points at a time."""
+        ``run_length`` consecutive points at a time; differentiable with respect to the parts given per point."""
         points = max(part.shape[-2] for part in inputs)
         if any(part.shape[0] != 1 for part in inputs):
             raise ValueError("grouped inference evaluates one shape at a time")
+        if torch.is_grad_enabled() and any(part.requires_grad for part in inputs if part.shape[-2] < points):
+            raise ValueError("grouped inference differentiates with respect to the points only, not the shape's code")
         varying = torch.cat([part[0].t() for part in inputs if part.shape[-2] == points])  # (features, P)
         readers = {index: self._input_terms(index, inputs, points) for index in range(len(self.weights))
                    if index == 0 or index in self.latent_in}
-        runs = [self._run(varying[:, start:start + self.run_length], readers) for start in range(0, points, self.run_length)]
+        if torch.is_grad_enabled() and varying.requires_grad:
+            runs = [_DifferentiableRun.apply(run, self, readers) for run in varying.split(self.run_length, dim=1)]
+        else:
+            runs = [self._run(run, readers)[0] for run in varying.split(self.run_length, dim=1)]
         return torch.cat(runs)[None]
 
     def _input_terms(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,28 +77,63 @@ class GroupedDecoder(nn.Module):
         varying = torch.cat([part_weight for part, part_weight in zip(inputs, columns) if part.shape[-2] == points], dim=1)
         return varying.t().contiguous(), bias + sum(shared, torch.zeros_like(bias[:, 0]))[:, None]
 
-    def _run(self, varying: torch.Tensor, readers: dict) -> torch.Tensor:
-        """SDF (n,) of one run: ``varying``, its points' input parts (features, n)."""
-        x, points = None, varying.shape[1]
-        passes = 2 if varying.requires_grad else 1  # the backward pass multiplies the same units again
+    def _run(self, varying: torch.Tensor, readers: dict, keep: bool = False) -> tuple[torch.Tensor, list]:
+        """SDF (n,) of one run (``varying``: its points' input parts, (features, n)). With ``keep``, per layer what
+        its backward pass needs: the weights joining its input rows to its active outputs (inputs, active), and
+        where those outputs are positive (active, n); the last layer's are its weights and None."""
+        x, points, kept = None, varying.shape[1], []
         for index, (previous_weight, _, bias) in enumerate(self.weights):
-            rows, weight_rows = [], []
-            if index > 0:
-                active = x.detach().any(dim=1).nonzero()[:, 0]  # units active (or NaN) at some point of the run
-                rows.append(x.index_select(0, active))
-                weight_rows.append(previous_weight.index_select(0, active))
+            rows, weight_rows = ([x], [previous_weight.index_select(0, active)]) if index > 0 else ([], [])
             if index in readers:
                 input_weight, bias = readers[index]
                 rows.append(varying)
                 weight_rows.append(input_weight)
             weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
             dense_rows = len(previous_weight) + (len(readers[index][0]) if index in readers else 0)
-            self.multiply_adds += passes * weight_rows.numel() * points
-            self.dense_multiply_adds += passes * dense_rows * weight_rows.shape[1] * points
-            x = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
-            if index < len(self.weights) - 1:
-                x = torch.relu_(x)
-        return torch.tanh(x[0])
+            self.multiply_adds += weight_rows.numel() * points
+            self.dense_multiply_adds += (2 if keep else 1) * dense_rows * weight_rows.shape[1] * points
+            z = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
+            if index == len(self.weights) - 1:
+                if keep:
+                    kept.append((weight_rows, None))
+                return torch.tanh(z[0]), kept
+            z = torch.relu_(z)
+            # the units active (or NaN) at some point of the run: ReLU outputs are >= 0, so a row's sum is
+            # non-zero exactly there (NaN included), and it is 15x faster than any() here
+            active = (z.sum(dim=1) != 0).nonzero()[:, 0]
+            x = z.index_select(0, active)
+            if keep:
+                kept.append((weight_rows.index_select(1, active), x > 0))
+
+
+class _DifferentiableRun(torch.autograd.Function):
+    """One run of :class:`GroupedDecoder` whose gradient with respect to its points' input parts goes back
+    through the active units alone: autograd through the forward's ops would multiply every output row of
+    each layer again, the zero gradients of its inactive units included (about twice the arithmetic)."""
+
+    @staticmethod
+    def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
+        sdf, ctx.layers = decoder._run(varying, readers, keep=True)
+        ctx.decoder, ctx.readers, ctx.features = decoder, readers, len(varying)
+        ctx.save_for_backward(sdf)
+        return sdf
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        (sdf,) = ctx.saved_tensors
+        gradient = (grad * (1 - sdf * sdf))[None]  # with respect to the last layer's outputs, (1, n)
+        varying_gradient = 0
+        for index in reversed(range(len(ctx.layers))):
+            weights, _ = ctx.layers[index]
+            rows = weights @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
+            ctx.decoder.multiply_adds += weights.numel() * gradient.shape[1]
+            if index in ctx.readers:
+                varying_gradient = varying_gradient + rows[-ctx.features:]
+                rows = rows[:-ctx.features]
+            if index > 0:
+                gradient = rows * ctx.layers[index - 1][1]
+        return varying_gradient, None, None
 
 
 def morton_order(points: torch.Tensor) -> torch.Tensor:

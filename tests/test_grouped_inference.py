@@ -40,6 +40,31 @@ def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant):
     assert decoder.multiply_adds < decoder.dense_multiply_adds  # some units left out (forward passes: both counted alike)
 
 
+def test_the_backward_pass_multiplies_only_the_active_units():
+    """A gradient goes back through each run's active outputs alone, so the backward pass costs less than
+    its forward pass (autograd through the forward's ops would multiply every output row again: as much)."""
+    grouped, _ = grouped_and_whole("deepsdf", hidden=(256,) * 4)
+    decoder = grouped.model.network.decoder
+    decoder.run_length = 64  # short runs, where this untrained network leaves units out (backward 0.60 of forward here)
+    points = in_ball(4096, seed=6)
+    with torch.no_grad():
+        grouped.in_chunks(points, 4096)
+    forward = decoder.multiply_adds
+    decoder.multiply_adds = 0
+    batch = points.clone().requires_grad_(True)
+    grouped.in_chunks(batch, 4096).sum().backward()
+    assert decoder.multiply_adds - forward < 0.75 * forward
+
+
+def test_a_shape_code_that_needs_a_gradient_is_refused():
+    """Grouped runs differentiate with respect to the points only; a code's gradient would be lost."""
+    grouped, _ = grouped_and_whole("deepsdf")
+    decoder = grouped.model.network.decoder
+    code = torch.zeros(1, 1, grouped.spec.latent_size, requires_grad=True)
+    with pytest.raises(ValueError, match="not the shape's code"):
+        decoder([code, in_ball(10, seed=7)[None]])
+
+
 def test_nearby_runs_leave_out_more_units_than_scattered_ones():
     """Sorted in Morton order, a run's points are close together, activate fewer units between them, and
     cost fewer multiply-adds than the same runs of the points in a random order; the values agree."""
