@@ -14,9 +14,11 @@ another blocking), wherever the points are.
 
 Activations run transposed, units x points, so a run's active units are
 rows of its activations and of the transposed weights (gathered as whole
-rows). A :class:`GroupedDecoder` evaluates the points in the order given;
-:class:`model.field.ShapeField` sorts them in Morton order first
-(:func:`morton_order`).
+rows). A gradient with respect to the points goes back through each run's
+active units alone (:class:`_DifferentiableRun`), so the normals' backward
+pass costs less than its forward pass. A :class:`GroupedDecoder` evaluates
+the points in the order given; :class:`model.field.ShapeField` sorts them
+in Morton order first (:func:`morton_order`).
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ class GroupedDecoder(nn.Module):
         its backward pass needs: the weights joining its input rows to its active outputs (inputs, active), and
         where those outputs are positive (active, n); the last layer's are its weights and None."""
         x, points, kept = None, varying.shape[1], []
+        multiply_adds = dense_multiply_adds = 0  # added to the module's counters once per run (its setattr is slow)
         for index, (previous_weight, _, bias) in enumerate(self.weights):
             rows, weight_rows = ([x], [previous_weight.index_select(0, active)]) if index > 0 else ([], [])
             if index in readers:
@@ -90,17 +93,19 @@ class GroupedDecoder(nn.Module):
                 weight_rows.append(input_weight)
             weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
             dense_rows = len(previous_weight) + (len(readers[index][0]) if index in readers else 0)
-            self.multiply_adds += weight_rows.numel() * points
-            self.dense_multiply_adds += (2 if keep else 1) * dense_rows * weight_rows.shape[1] * points
+            multiply_adds += weight_rows.numel() * points
+            dense_multiply_adds += (2 if keep else 1) * dense_rows * weight_rows.shape[1] * points
             z = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
             if index == len(self.weights) - 1:
                 if keep:
                     kept.append((weight_rows, None))
+                self.multiply_adds += multiply_adds
+                self.dense_multiply_adds += dense_multiply_adds
                 return torch.tanh(z[0]), kept
             z = torch.relu_(z)
             # the units active (or NaN) at some point of the run: ReLU outputs are >= 0, so a row's sum is
             # non-zero exactly there (NaN included), and it is 15x faster than any() here
-            active = (z.sum(dim=1) != 0).nonzero()[:, 0]
+            active = z.sum(dim=1).nonzero()[:, 0]
             x = z.index_select(0, active)
             if keep:
                 kept.append((weight_rows.index_select(1, active), x > 0))
@@ -127,12 +132,12 @@ class _DifferentiableRun(torch.autograd.Function):
         for index in reversed(range(len(ctx.layers))):
             weights, _ = ctx.layers[index]
             rows = weights @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
-            ctx.decoder.multiply_adds += weights.numel() * gradient.shape[1]
             if index in ctx.readers:
                 varying_gradient = varying_gradient + rows[-ctx.features:]
                 rows = rows[:-ctx.features]
             if index > 0:
                 gradient = rows * ctx.layers[index - 1][1]
+        ctx.decoder.multiply_adds += sum(weights.numel() for weights, _ in ctx.layers) * len(sdf)
         return varying_gradient, None, None
 
 
