@@ -181,7 +181,8 @@ def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smo
 
 def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, dict]]:
     """The ``render.json`` of an earlier render into ``out`` with this fingerprint (None where there is
-    none), and those of its frame records whose files are all on disk, by frame."""
+    none), and those of its frame records whose files are all on disk, by frame (a record that lists no
+    files, as some written during the nineteenth session's work do, is rendered again)."""
     path = out / "render.json"
     try:
         earlier = json.loads(path.read_text()) if path.is_file() else None
@@ -189,8 +190,8 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
         earlier = None
     if not isinstance(earlier, dict) or earlier.get("fingerprint") != fingerprint:
         return None, {}
-    kept = {record["frame"]: record for record in earlier["frames"]
-            if all((frame_folder(out, record["frame"]) / name).is_file() for name in record["files"])}
+    kept = {record["frame"]: record for record in earlier.get("frames", [])
+            if "files" in record and all((frame_folder(out, record["frame"]) / name).is_file() for name in record["files"])}
     return earlier, kept
 
 

@@ -595,8 +595,8 @@ def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, 
 def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, monkeypatch):
     """Frames an interrupted run finished are kept (not traced or written again); a finished render is
     neither prepared nor written again; another field and GT into the same folder render every frame
-    again, fewer frames remove the others' images, a frame with a file missing and an unusable render.json
-    are rendered again."""
+    again, fewer frames remove the others' images, a frame with a file missing, a frame record that lists
+    no files and an unusable render.json are rendered again."""
     import sdfrender.render
     from sdfrender.experiment_shapes import load_shape
     from sdfrender.shipped_default import shipped_experiment
@@ -651,6 +651,11 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
     (out / "frames" / "001" / "neural_depth.exr").unlink()  # a frame with a file missing is rendered again
     traced.clear()
     assert render(out, spot, three)["complete"] and traced == [[1]]
+    report = json.loads((out / "render.json").read_text())
+    del report["frames"][2]["files"]
+    (out / "render.json").write_text(json.dumps(report))
+    traced.clear()
+    assert render(out, spot, three)["complete"] and traced == [[2]]
     for unusable in ("[]", "{not json"):
         (out / "render.json").write_text(unusable)
         traced.clear()
