@@ -114,7 +114,8 @@ class GroupedDecoder(nn.Module):
 class _DifferentiableRun(torch.autograd.Function):
     """One run of :class:`GroupedDecoder` whose gradient with respect to its points' input parts goes back
     through the active units alone: autograd through the forward's ops would multiply every output row of
-    each layer again, the zero gradients of its inactive units included (about twice the arithmetic)."""
+    each layer again, the zero gradients of its inactive units included (as many multiply-adds as the
+    forward pass, against 0.52 of them on the paper-size DeepSDF's normals; bench/HISTORY.md)."""
 
     @staticmethod
     def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
