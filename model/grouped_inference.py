@@ -92,7 +92,7 @@ class GroupedDecoder(nn.Module):
                 rows.append(varying)
                 weight_rows.append(input_weight)
             weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
-            dense_rows = len(previous_weight) + (len(readers[index][0]) if index in readers else 0)
+            dense_rows = len(previous_weight) + (len(input_weight) if index in readers else 0)
             multiply_adds += weight_rows.numel() * points
             dense_multiply_adds += (2 if keep else 1) * dense_rows * weight_rows.shape[1] * points
             z = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))

@@ -61,7 +61,6 @@ class EmptySpaceGrid:
         self.evaluations = evaluations
         self.value_error = value_error
         self.occupied_fraction = float(may_hold_surface.mean())
-        self.surface_blocks = np.argwhere(may_hold_surface)  # (K, 3) block indices, where rays evaluate the SDF
         if may_hold_surface.any():
             distance = distance_transform_cdt(~may_hold_surface, metric="chessboard")
         else:

@@ -182,7 +182,7 @@ def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smo
 def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, dict]]:
     """The ``render.json`` of an earlier render into ``out`` with this fingerprint (None where there is
     none), and those of its frame records whose files are all on disk, by frame (a record that lists no
-    files, as some written during the nineteenth session's work do, is rendered again)."""
+    files, as some an older sdfrender wrote, is rendered again)."""
     path = out / "render.json"
     try:
         earlier = json.loads(path.read_text()) if path.is_file() else None

@@ -37,7 +37,7 @@ def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant):
     (sdf_whole, grad_whole), (sdf_grouped, grad_grouped) = values
     assert torch.allclose(sdf_grouped, sdf_whole, atol=1e-6)
     assert torch.allclose(grad_grouped, grad_whole, rtol=1e-4, atol=1e-6)
-    assert decoder.multiply_adds < decoder.dense_multiply_adds  # some units left out (forward passes: both counted alike)
+    assert decoder.multiply_adds < decoder.dense_multiply_adds  # some units left out (both count forward and backward passes)
 
 
 def test_the_backward_pass_multiplies_only_the_active_units():
