@@ -13,7 +13,8 @@ at a time, so a frame's neural seconds and evaluations are its group's share.
 
 A render resumes: ``render.json`` is rewritten after every frame,
 with the fingerprint of what was rendered (:func:`render_fingerprint`: rig,
-evaluator, label, network weights and code, GT mesh, sdfrender's version).
+evaluator, label, network weights and shape code, GT mesh, and the source of
+the code that renders: the ``sdfrender`` and ``model`` packages).
 A later run with the same fingerprint keeps the frames it lists and renders
 only the rest (and writes nothing where none is missing); with another
 fingerprint it renders every frame again.
@@ -161,12 +162,10 @@ def turntable_frame(folder: Path) -> np.ndarray:
 
 def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smooth_gt: bool) -> str:
     """A digest of everything a render's images depend on: the rig, evaluator, label and GT shading, the
-    field's tensors (network weights and the shape's code), the GT mesh (file bytes or arrays) and
-    sdfrender's version. Frames of an earlier run with the same fingerprint are kept."""
-    from . import __version__
-
+    field's tensors (network weights and the shape's code), the GT mesh (file bytes or arrays) and the
+    rendering code (:func:`source_digest`). Frames of an earlier run with the same fingerprint are kept."""
     digest = hashlib.sha256(json.dumps([rig.to_dict(), evaluator if field is not None else None, label, smooth_gt,
-                                        __version__]).encode())
+                                        source_digest()]).encode())
     if field is not None:
         for name, tensor in sorted(field.export().items()):
             digest.update(name.encode())
@@ -176,6 +175,20 @@ def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smo
     elif gt_mesh is not None:
         for array in gt_mesh:
             digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def source_digest(packages: tuple[Path, ...] | None = None) -> str:
+    """A digest of the Python source in ``packages`` (folders; by default the ``sdfrender`` and ``model``
+    packages, the code an image depends on): a change to the tracer or the network that leaves sdfrender's
+    version as it was still renders every frame again."""
+    import model
+
+    digest = hashlib.sha256()
+    for package in packages or (Path(__file__).parent, Path(model.__file__).parent):
+        for path in sorted(package.rglob("*.py")):
+            digest.update(path.relative_to(package.parent).as_posix().encode())
+            digest.update(path.read_bytes())
     return digest.hexdigest()
 
 

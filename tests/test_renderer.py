@@ -660,3 +660,27 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
         (out / "render.json").write_text(unusable)
         traced.clear()
         assert render(out, spot, three)["complete"] and traced == [[0, 1, 2]]
+
+
+def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path, monkeypatch):
+    import shutil
+    from pathlib import Path
+
+    import model
+    import sdfrender
+    import sdfrender.render
+
+    packages = []
+    for package in (Path(sdfrender.__file__).parent, Path(model.__file__).parent):
+        packages.append(shutil.copytree(package, tmp_path / package.name, ignore=shutil.ignore_patterns("__pycache__")))
+    copies = tuple(packages)
+    assert sdfrender.render.source_digest(copies) == sdfrender.render.source_digest()
+    tracer = tmp_path / "sdfrender" / "sphere_tracer.py"
+    tracer.write_text(tracer.read_text().replace("step_factor: float = 0.9", "step_factor: float = 0.8"))
+    assert sdfrender.render.source_digest(copies) != sdfrender.render.source_digest()
+
+    rig = load_rig("turntable").with_overrides(frames=2, resolution=16)
+    fingerprint = sdfrender.render.render_fingerprint(rig, None, None, "torch", "label", False)
+    changed = sdfrender.render.source_digest(copies)
+    monkeypatch.setattr(sdfrender.render, "source_digest", lambda: changed)
+    assert sdfrender.render.render_fingerprint(rig, None, None, "torch", "label", False) != fingerprint
