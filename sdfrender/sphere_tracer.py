@@ -59,9 +59,10 @@ compacted with ``dr.compress``):
    the tolerance after ``refine_steps`` (9% more evaluations per frame,
    normals off a converged trace by 0.5 degrees at the 99th percentile
    instead of 0.04; bench/HISTORY.md);
-5. one reverse-mode AD pass at the refined hits gives the normals (the
-   normalized gradient) and a last Newton correction of the depth from the
-   same evaluation.
+5. a reverse-mode AD pass at the refined hits (``NORMAL_BATCH`` at a time,
+   which bounds the memory it keeps) gives the normals (the normalized
+   gradient) and a last Newton correction of the depth from the same
+   evaluation.
 
 Depth is the ray distance from the ray origin (Mitsuba's near plane), as in
 Mitsuba's ``aov`` depth, so images line up with the ground truth. With an
@@ -83,6 +84,9 @@ import numpy as np
 
 from .empty_space import TRUSTED_DISTANCE
 from .render_images import DepthNormals
+
+
+NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (4 frames of 256^2 take one)
 
 
 @dataclass(frozen=True)
@@ -253,20 +257,36 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     t_estimate = dr.select(dr.isfinite(t_estimate), t_estimate, t1)
     bracket = dr.abs(t1 - t0)
 
-    # 5. normals and a last Newton step from one reverse-mode pass
-    points = o + d * t_estimate
-    dr.enable_grad(points)
-    f = evaluator(points, True)
-    dr.backward(f)
-    gradient = dr.grad(points)
+    # 5. normals and a last Newton step from reverse-mode passes
+    f, gradient = _values_and_gradients(evaluator, o + d * t_estimate)
     slope = dr.dot(gradient, d)
-    correction = dr.select(slope < -1e-3, -dr.detach(f) / slope, 0.0)
+    correction = dr.select(slope < -1e-3, -f / slope, 0.0)
     t_final = t_estimate + dr.clip(correction, -bracket, bracket)
     index = np.array(ray)
     depth[index] = np.array(t_final)
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
     return TraceResult(image, evaluations, int(unconverged))
+
+
+def _values_and_gradients(evaluator, points):
+    """The SDF and its gradient at ``points``, from reverse-mode passes of at most ``NORMAL_BATCH`` points
+    each: what a pass keeps for its backward step grows with its points (about 5 kB a point for a
+    paper-size DeepSDF), and a 2048^2 render's hits would otherwise all be in one."""
+    import mitsuba as mi
+
+    count = dr.width(points)
+    values, gradients = dr.zeros(mi.Float, count), dr.zeros(mi.Vector3f, count)
+    for start in range(0, count, NORMAL_BATCH):
+        batch = dr.arange(mi.UInt32, start, min(start + NORMAL_BATCH, count))
+        part = dr.gather(mi.Vector3f, points, batch)
+        dr.enable_grad(part)
+        f = evaluator(part, True)
+        dr.backward(f)
+        dr.scatter(values, dr.detach(f), batch)
+        dr.scatter(gradients, dr.grad(part), batch)
+        dr.eval(values, gradients)
+    return values, gradients
 
 
 def _grid_samples(empty_space, points, directions, active, settings: TraceSettings):

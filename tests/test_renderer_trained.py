@@ -85,6 +85,17 @@ def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot
         assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
 
 
+def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, monkeypatch):
+    import sdfrender.sphere_tracer
+
+    monkeypatch.setattr(sdfrender.sphere_tracer, "NORMAL_BATCH", 1000)  # a frame's hits in several passes
+    batched = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch").views(list(FRAMES))
+    for alone, view in zip(renders["torch"], batched):
+        assert alone.hit.sum() > 3 * 1000 and np.array_equal(alone.hit, view.neural.hit)
+        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5  # batch composition moves fp32 rounding only
+        assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
+
+
 def test_grouped_inference_in_the_torch_evaluator_changes_no_image(spot, renders):
     """The torch evaluator's fp32 field evaluates each call's points in runs of nearby points through the
     units active in each (model.grouped_inference); traced with the whole field on the same grid, the
