@@ -86,7 +86,7 @@ from .empty_space import TRUSTED_DISTANCE
 from .render_images import DepthNormals
 
 
-NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (4 frames of 256^2 take one)
+NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (half of 4 frames' pixels at 256^2)
 
 
 @dataclass(frozen=True)
