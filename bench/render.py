@@ -7,8 +7,9 @@ first training shape, over --frames views of the turntable rig, in one run:
   active rays compacted, normals by autograd), fp32;
 - sdfrender's tracer with each evaluator (coopvec, torch, torch-bf16), with
   empty-space skipping, a frame per trace and (as `sdfrender render` does)
-  FRAMES_PER_TRACE frames per trace (mean ms per frame; the two alternate,
-  twice, and the gain is against the mean of single frames); the grid's one-off
+  the frames it traces together (FRAMES_PER_TRACE up to 1024^2; mean ms per
+  frame; the two alternate, twice, and the gain is against the mean of single
+  frames); the grid's one-off
   cost per shape is printed apart and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Also the largest bf16-vs-fp32 SDF difference near the surface (what the
@@ -43,7 +44,7 @@ from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
 from sdfrender.sdf_evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
-from sdfrender.render import FRAMES_PER_TRACE, frame_groups  # noqa: E402
+from sdfrender.render import frame_groups  # noqa: E402
 from sdfrender.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
 
 
@@ -147,14 +148,14 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         if decoder is not None:
             decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
         rounds = 2
-        for _ in range(rounds):  # one frame per trace and FRAMES_PER_TRACE per trace alternate
+        for _ in range(rounds):  # one frame per trace and frames traced together alternate
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
             start, together = time.perf_counter(), 0
-            for group in frame_groups(list(range(len(views)))):
+            for group in frame_groups(list(range(len(views))), pixels):
                 rays = [views[index][1:] for index in group]
                 together += trace_views(rays, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)[1]
             together_seconds.append((time.perf_counter() - start) / len(views))
@@ -162,7 +163,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         amortized = ms + 1000 * grid_seconds / 24
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
         ms_together = median_ms(together_seconds)
-        label = f"  {min(FRAMES_PER_TRACE, len(views))} frames per trace"
+        label = f"  {len(frame_groups(list(range(len(views))), pixels)[0])} frames per trace"
         print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
               f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         if getattr(evaluator, "march_error", 0.0):

@@ -9,7 +9,8 @@ scale 30 degrees; magenta: a hit in one image only). ``OUT/turntable.gif``
 shows GT, neural and the normal error side by side; ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
-at a time, so a frame's neural seconds and evaluations are its group's share.
+at a time (one at a time from 2048^2: :func:`frame_groups`), so a frame's neural
+seconds and evaluations are its group's share.
 
 A render resumes: ``render.json`` is rewritten after every frame,
 with the fingerprint of what was rendered (:func:`render_fingerprint`: rig,
@@ -47,13 +48,19 @@ class RenderError(ValueError):
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
-# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md)
+# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md) ...
 FRAMES_PER_TRACE = 4
+# ... while their rays number at most this (4 frames of 1024^2): a wavefront's memory grows with its rays
+# (a paper-size DeepSDF's trace of 4 frames at 1024^2 peaked at 2.9 GB, 1 frame at 1.3 GB), so frames from
+# 2048^2 are traced one by one (at 512^2 one by one was 1.14x slower; bench/HISTORY.md)
+RAYS_PER_TRACE = 4 * 1024**2
 
 
-def frame_groups(frames: list[int]) -> list[list[int]]:
-    """``frames`` in the groups traced together, FRAMES_PER_TRACE at a time."""
-    return [frames[first:first + FRAMES_PER_TRACE] for first in range(0, len(frames), FRAMES_PER_TRACE)]
+def frame_groups(frames: list[int], pixels: int) -> list[list[int]]:
+    """``frames`` of ``pixels`` rays each in the groups traced together: FRAMES_PER_TRACE at a time, fewer
+    where they would be more than RAYS_PER_TRACE rays, and at least one."""
+    size = max(1, min(FRAMES_PER_TRACE, RAYS_PER_TRACE // pixels))
+    return [frames[first:first + size] for first in range(0, len(frames), size)]
 
 
 @dataclass
@@ -235,7 +242,7 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
             "seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
             "occupied_fraction": renderer.grid.occupied_fraction, "value_error": renderer.grid.value_error,
         } if renderer.grid else None
-    for group in frame_groups(missing):
+    for group in frame_groups(missing, rig.resolution**2):
         for frame, view in zip(group, renderer.views(group)):
             folder = frame_folder(out, frame)
             records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))

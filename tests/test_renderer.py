@@ -684,3 +684,20 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
     changed = sdfrender.render.source_digest(copies)
     monkeypatch.setattr(sdfrender.render, "source_digest", lambda: changed)
     assert sdfrender.render.render_fingerprint(rig, None, None, "torch", "label", False) != fingerprint
+
+
+def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monkeypatch):
+    import sdfrender.render
+    from sdfrender.experiment_shapes import load_shape
+    from sdfrender.render import frame_groups
+    from sdfrender.shipped_default import shipped_experiment
+
+    assert frame_groups(list(range(6)), 1024**2) == [[0, 1, 2, 3], [4, 5]] == frame_groups(list(range(6)), 32**2)
+    assert frame_groups([0, 1, 2], 2048**2) == [[0], [1], [2]] == frame_groups([0, 1, 2], 4096**2)
+    traced, views = [], sdfrender.render.ShapeRenderer.views
+    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
+    monkeypatch.setattr(sdfrender.render, "RAYS_PER_TRACE", 2 * 32**2)
+    bob = load_shape(shipped_experiment(), "cc0/bob")
+    rig = load_rig("turntable").with_overrides(frames=3, resolution=32)
+    sdfrender.render.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
+    assert traced == [[0, 1], [2]]
