@@ -12,7 +12,9 @@ first training shape, over --frames views of the turntable rig, in one run:
   frames); the grid's one-off
   cost per shape is printed apart and amortized over a 24-frame turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
-Also the largest bf16-vs-fp32 SDF difference near the surface (what the
+Per evaluator, where a frame's evaluations go (marching on the rays that hit
+and on those that miss, refinement, and the normals' points; the tracer's own
+counts). Also the largest bf16-vs-fp32 SDF difference near the surface (what the
 tracer's precise band must exceed), and for the fp32 torch evaluator its
 frame's network arithmetic (its grouped inference counts its multiply-adds,
 model.grouped_inference) against this run's best fp32 GEMM rate (the least
@@ -80,6 +82,17 @@ def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torc
     return depth, normals, evaluations
 
 
+def stage_line(stages: list[dict[str, int]]) -> str:
+    """Where a frame's evaluations go, as the tracer counts them (``TraceResult.stages``), mean per frame."""
+    mean = {key: np.mean([frame[key] for frame in stages]) for key in stages[0]}
+    hits, misses = max(mean["rays that hit"], 1), max(mean["rays that miss after evaluating"], 1)
+    return (f"  evaluations per frame: marching {mean['marching, rays that hit']:,.0f} on the rays that hit "
+            f"({mean['marching, rays that hit'] / hits:.2f} per hit), {mean['marching, rays that miss']:,.0f} on the "
+            f"{mean['rays that miss after evaluating']:,.0f} rays that miss after evaluating "
+            f"({mean['marching, rays that miss'] / misses:.1f} each); refinement {mean['refinement']:,.0f} "
+            f"({mean['refinement'] / hits:.2f} per hit); normals at {mean['normals']:,.0f} hits")
+
+
 def median_ms(seconds: list[float]) -> float:
     return 1000 * float(np.median(seconds))
 
@@ -143,7 +156,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         grid = prepare_for_tracing(evaluator)
         grid_seconds = time.perf_counter() - start
         trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
-        seconds, evaluations, together_seconds = [], [], []
+        seconds, evaluations, together_seconds, stages = [], [], [], []
         decoder = grouped_decoder(evaluator)
         if decoder is not None:
             decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
@@ -154,6 +167,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
+                stages.append(result.stages)
             start, together = time.perf_counter(), 0
             for group in frame_groups(list(range(len(views))), pixels):
                 rays = [views[index][1:] for index in group]
@@ -166,6 +180,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         label = f"  {len(frame_groups(list(range(len(views))), pixels)[0])} frames per trace"
         print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
               f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
+        print(stage_line(stages))
         if getattr(evaluator, "march_error", 0.0):
             print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, "
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")

@@ -126,6 +126,7 @@ class TraceResult:
     image: DepthNormals
     evaluations: int           # point evaluations of the SDF (marching and refinement)
     unconverged: int           # rays still marching after max_steps (drawn as misses)
+    stages: dict[str, int]     # where they went, and the normals' points (:func:`_stage_counts`)
 
 
 def trace(origins, directions, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
@@ -174,6 +175,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
 
     hit = dr.zeros(mi.Bool, count)
     hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer = (dr.zeros(Float, count) for _ in range(5))
+    marched = dr.zeros(mi.UInt32, count)  # marching evaluations per ray
     evaluations = 0
     band = settings.precise_band_of(evaluator)
     for _ in range(settings.max_steps):  # 2.-3. march the still active rays
@@ -203,11 +205,13 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         points = o + d * t
         f = evaluator(points, False)
         evaluations += dr.width(ray)
+        dr.scatter_add(marched, 1, ray)
         if not evaluator.march_is_precise:  # near the surface the march's own precision decides nothing
             near = dr.compress(f < band)
             if dr.width(near):
                 dr.scatter(f, evaluator(dr.gather(mi.Vector3f, points, near), True), near)
                 evaluations += dr.width(near)
+                dr.scatter_add(marched, 1, dr.gather(mi.UInt32, ray, near))
         # an over-relaxed step is only safe if the spheres of the two samples overlap; else step back
         failed = risky & adjacent & (f + f_before < t - t_before)
         crossed = ~failed & (f < 0)
@@ -241,7 +245,8 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     width, height = resolution
     depth, normals = np.zeros(count, np.float32), np.zeros((count, 3), np.float32)
     if dr.width(ray) == 0:
-        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations, int(unconverged))
+        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations,
+                           int(unconverged), _stage_counts(marched, hit, evaluations))
     o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
     t1, f1, t0, f0, t_outer = (dr.gather(Float, a, ray) for a in (hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer))
     f0 = dr.select(dr.isfinite(f0), f0, -f1)  # a ray that starts inside: no sample before it
@@ -266,7 +271,18 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     depth[index] = np.array(t_final)
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))
-    return TraceResult(image, evaluations, int(unconverged))
+    return TraceResult(image, evaluations, int(unconverged), _stage_counts(marched, hit, evaluations))
+
+
+def _stage_counts(marched, hit, evaluations: int) -> dict[str, int]:
+    """Where a trace's ``evaluations`` went, from each ray's marching evaluations (``marched``) and whether it
+    hit: marching on rays that hit and on rays that miss, and refinement (the rest); the normals' points
+    (one forward and one backward pass per hit, not among the evaluations); the rays that hit and that
+    missed after evaluating."""
+    marched, hit = np.array(marched), np.array(hit, bool)
+    return {"marching, rays that hit": int(marched[hit].sum()), "marching, rays that miss": int(marched[~hit].sum()),
+            "refinement": evaluations - int(marched.sum()), "normals": int(hit.sum()),
+            "rays that hit": int(hit.sum()), "rays that miss after evaluating": int((marched[~hit] > 0).sum())}
 
 
 def _values_and_gradients(evaluator, points):

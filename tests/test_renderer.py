@@ -701,3 +701,20 @@ def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monke
     rig = load_rig("turntable").with_overrides(frames=3, resolution=32)
     sdfrender.render.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
     assert traced == [[0, 1], [2]]
+
+
+def test_a_trace_counts_where_its_evaluations_go():
+    from sdfrender.sdf_evaluators import AnalyticSphere
+    from sdfrender.sphere_tracer import TraceSettings, trace
+
+    use_backend("cpu")
+    rig = load_rig("turntable").with_overrides(resolution=64)
+    origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(0)))
+    result = trace(origins, directions, AnalyticSphere(), (64, 64), TraceSettings().for_pixels(rig.pixel_footprint()))
+    stages, hits = result.stages, int((result.image.depth > 0).sum())
+    assert stages["rays that hit"] == stages["normals"] == hits > 0
+    assert stages["marching, rays that hit"] >= hits  # each hit's crossing sample, at least
+    assert 0 < stages["rays that miss after evaluating"] <= 64 * 64 - hits
+    assert stages["marching, rays that miss"] >= stages["rays that miss after evaluating"]
+    assert hits <= stages["refinement"] <= TraceSettings().refine_steps * hits  # no grid: no hit refined twice
+    assert stages["marching, rays that hit"] + stages["marching, rays that miss"] < result.evaluations
