@@ -6,7 +6,8 @@ For every frame of the rig, in ``OUT/frames/<frame>/``:
 ``*_normal.png``, ``*_shaded.png``, and, when both exist, ``depth_error.png``
 (|depth difference|, full scale 0.02) and ``normal_error.png`` (angle, full
 scale 30 degrees; magenta: a hit in one image only). ``OUT/turntable.gif``
-shows GT, neural and the normal error side by side; ``OUT/render.json``
+shows GT, neural and the normal error side by side (at most ``GIF_PANEL_SIZE``
+pixels high; the frames' own images keep the rig's resolution); ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
 at a time (one at a time from 2048^2: :func:`frame_groups`), so a frame's neural
@@ -38,6 +39,7 @@ from .image_metrics import shape_metrics, view_metrics
 from .render_images import DepthNormals
 from .rigs import Rig
 
+GIF_PANEL_SIZE = 512  # turntable.gif is a preview: a 24-frame GIF of 2048^2 panels took 23 s and 3.7 GB to write
 DEPTH_ERROR_SCALE = 0.02
 NORMAL_ERROR_SCALE_DEG = 30.0
 
@@ -160,11 +162,23 @@ def frame_folder(out: Path, frame: int) -> Path:
 
 
 def turntable_frame(folder: Path) -> np.ndarray:
-    """GT | neural | normal error, side by side, from a frame's PNGs."""
+    """GT | neural | normal error, side by side, from a frame's PNGs, each averaged over blocks of the least
+    whole number of pixels squared that makes it at most GIF_PANEL_SIZE pixels high."""
     import imageio.v3 as iio
 
     names = [name for name in ("gt_shaded", "neural_shaded", "normal_error") if (folder / f"{name}.png").is_file()]
-    return np.concatenate([iio.imread(folder / f"{name}.png")[..., :3] for name in names], axis=1)
+    panels = [iio.imread(folder / f"{name}.png")[..., :3] for name in names]
+    factor = -(-panels[0].shape[0] // GIF_PANEL_SIZE)
+    if factor > 1:
+        panels = [_block_mean(panel, factor) for panel in panels]
+    return np.concatenate(panels, axis=1)
+
+
+def _block_mean(image: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W, C) uint8 -> the means of its factor x factor blocks (a remainder of rows or columns dropped)."""
+    height, width = image.shape[0] // factor, image.shape[1] // factor
+    blocks = image[:height * factor, :width * factor].reshape(height, factor, width, factor, -1)
+    return np.round(blocks.mean(axis=(1, 3))).astype(np.uint8)
 
 
 def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smooth_gt: bool) -> str:

@@ -718,3 +718,21 @@ def test_a_trace_counts_where_its_evaluations_go():
     assert stages["marching, rays that miss"] >= stages["rays that miss after evaluating"]
     assert hits <= stages["refinement"] <= TraceSettings().refine_steps * hits  # no grid: no hit refined twice
     assert stages["marching, rays that hit"] + stages["marching, rays that miss"] < result.evaluations
+
+
+def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, monkeypatch, shipped_meshes):
+    import imageio.v3 as iio
+
+    import sdfrender.render
+    from sdfrender.cli import main
+
+    monkeypatch.setattr(sdfrender.render, "GIF_PANEL_SIZE", 16)
+    out = tmp_path / "spot"
+    assert main(["render", "--mesh", str(shipped_meshes / "cc0" / "spot.obj"), "--frames", "2", "--resolution", "40",
+                 "--out", str(out), "--quiet"]) == 0
+    shaded = iio.imread(out / "frames" / "001" / "gt_shaded.png")[..., :3].astype(float)
+    assert shaded.shape == (40, 40, 3)  # the frame's own images keep the rig's resolution
+    reduced = sdfrender.render.turntable_frame(out / "frames" / "001")
+    assert reduced.shape == (13, 13, 3)  # 40 / 3, the least whole factor that fits in 16
+    assert np.abs(reduced - shaded[:39, :39].reshape(13, 3, 13, 3, 3).mean(axis=(1, 3))).max() <= 0.5
+    assert iio.imread(out / "turntable.gif", index=None).shape[:3] == (2, 13, 13)
