@@ -288,7 +288,7 @@ def _stage_counts(marched, hit, evaluations: int) -> dict[str, int]:
 def _values_and_gradients(evaluator, points):
     """The SDF and its gradient at ``points``, from reverse-mode passes of at most ``NORMAL_BATCH`` points
     each: what a pass keeps for its backward step grows with its points (about 5 kB a point for a
-    paper-size DeepSDF), and a 2048^2 render's hits would otherwise all be in one."""
+    paper-size DeepSDF), and a large render's hits would otherwise all be in one."""
     import mitsuba as mi
 
     count = dr.width(points)
