@@ -10,7 +10,7 @@ shows GT, neural and the normal error side by side (at most ``GIF_PANEL_SIZE``
 pixels high; the frames' own images keep the rig's resolution); ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
-at a time (one at a time from 2048^2: :func:`frame_groups`), so a frame's neural
+at a time (one at a time from 2048^2, in tiles of rows beyond: :func:`frame_groups`), so a frame's neural
 seconds and evaluations are its group's share.
 
 A render resumes: ``render.json`` is rewritten after every frame,
@@ -50,18 +50,18 @@ class RenderError(ValueError):
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
-# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md) ...
+# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md), and at 512^2 fp32
+# frames 1.14x; fewer where they would be more than the tracer's WAVEFRONT_RAYS
 FRAMES_PER_TRACE = 4
-# ... while their rays number at most this (4 frames of 1024^2): a wavefront's memory grows with its rays
-# (a paper-size DeepSDF's trace of 4 frames at 1024^2 peaked at 2.9 GB, 1 frame at 1.3 GB), so frames from
-# 2048^2 are traced one by one (at 512^2 one by one was 1.14x slower; bench/HISTORY.md)
-RAYS_PER_TRACE = 4 * 1024**2
 
 
 def frame_groups(frames: list[int], pixels: int) -> list[list[int]]:
     """``frames`` of ``pixels`` rays each in the groups traced together: FRAMES_PER_TRACE at a time, fewer
-    where they would be more than RAYS_PER_TRACE rays, and at least one."""
-    size = max(1, min(FRAMES_PER_TRACE, RAYS_PER_TRACE // pixels))
+    where they would be more than the tracer's WAVEFRONT_RAYS rays (a larger frame alone is traced in
+    tiles of rows), and at least one."""
+    from .sphere_tracer import WAVEFRONT_RAYS
+
+    size = max(1, min(FRAMES_PER_TRACE, WAVEFRONT_RAYS // pixels))
     return [frames[first:first + size] for first in range(0, len(frames), size)]
 
 

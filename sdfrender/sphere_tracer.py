@@ -87,6 +87,9 @@ from .render_images import DepthNormals
 
 
 NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (half of 4 frames' pixels at 256^2)
+# rays traced in one wavefront at most (4 frames of 1024^2): its memory grows with its rays, about 660 bytes
+# a ray for the paper-size DeepSDF (a 4-frame trace at 1024^2 peaked at 2.9 GB; bench/HISTORY.md)
+WAVEFRONT_RAYS = 4 * 1024**2
 
 
 @dataclass(frozen=True)
@@ -146,15 +149,25 @@ def trace(origins, directions, evaluator, resolution: tuple[int, int], settings:
 def trace_views(rays, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
                 empty_space=None) -> tuple[list[DepthNormals], int]:
     """Trace several views' rays ([(origins, directions)], each of ``resolution``) in one wavefront:
-    the last rays of every view share the evaluator's calls. Their images and the evaluations of all."""
+    the last rays of every view share the evaluator's calls. Their images and the evaluations of all.
+    Beyond ``WAVEFRONT_RAYS`` rays, the views' rows are traced in tiles of at most that many."""
     import mitsuba as mi
 
     origins, directions = (mi.Vector3f([dr.concat([ray[part][axis] for ray in rays]) for axis in range(3)]) for part in (0, 1))
     width, height = resolution
-    result = trace(origins, directions, evaluator, (width, height * len(rays)), settings, empty_space)
-    images = [DepthNormals(depth, normals) for depth, normals in
-              zip(np.split(result.image.depth, len(rays)), np.split(result.image.normals, len(rays)))]
-    return images, result.evaluations
+    rows, tile = height * len(rays), max(1, WAVEFRONT_RAYS // width)
+    depth, normals, evaluations = [], [], 0
+    for first in range(0, rows, tile):
+        last = min(first + tile, rows)
+        part = dr.arange(mi.UInt32, first * width, last * width)
+        result = trace(dr.gather(mi.Vector3f, origins, part), dr.gather(mi.Vector3f, directions, part), evaluator,
+                       (width, last - first), settings, empty_space)
+        depth.append(result.image.depth)
+        normals.append(result.image.normals)
+        evaluations += result.evaluations
+    images = [DepthNormals(*view) for view in zip(np.split(np.concatenate(depth), len(rays)),
+                                                    np.split(np.concatenate(normals), len(rays)))]
+    return images, evaluations
 
 
 def _trace(origins, directions, evaluator, resolution, settings, empty_space) -> TraceResult:

@@ -688,6 +688,7 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
 
 def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monkeypatch):
     import sdfrender.render
+    import sdfrender.sphere_tracer
     from sdfrender.experiment_shapes import load_shape
     from sdfrender.render import frame_groups
     from sdfrender.shipped_default import shipped_experiment
@@ -696,7 +697,7 @@ def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monke
     assert frame_groups([0, 1, 2], 2048**2) == [[0], [1], [2]] == frame_groups([0, 1, 2], 4096**2)
     traced, views = [], sdfrender.render.ShapeRenderer.views
     monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
-    monkeypatch.setattr(sdfrender.render, "RAYS_PER_TRACE", 2 * 32**2)
+    monkeypatch.setattr(sdfrender.sphere_tracer, "WAVEFRONT_RAYS", 2 * 32**2)
     bob = load_shape(shipped_experiment(), "cc0/bob")
     rig = load_rig("turntable").with_overrides(frames=3, resolution=32)
     sdfrender.render.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
@@ -736,3 +737,25 @@ def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, monkeypatch, sh
     assert reduced.shape == (13, 13, 3)  # 40 / 3, the least whole factor that fits in 16
     assert np.abs(reduced - shaded[:39, :39].reshape(13, 3, 13, 3, 3).mean(axis=(1, 3))).max() <= 0.5
     assert iio.imread(out / "turntable.gif", index=None).shape[:3] == (2, 13, 13)
+
+
+def test_views_beyond_a_wavefront_are_traced_in_tiles_of_rows_with_the_same_images(monkeypatch):
+    import drjit as dr
+
+    import sdfrender.sphere_tracer
+    from sdfrender.sdf_evaluators import AnalyticTorus
+    from sdfrender.sphere_tracer import TraceSettings, trace, trace_views
+
+    use_backend("cpu")
+    rig = load_rig("turntable").with_overrides(resolution=32)
+    rays = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in (0, 1)]
+    settings = TraceSettings().for_pixels(rig.pixel_footprint())
+    whole, whole_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
+    traced = []
+    monkeypatch.setattr(sdfrender.sphere_tracer, "WAVEFRONT_RAYS", 10 * 32)  # tiles of 10 rows, one across the views
+    monkeypatch.setattr(sdfrender.sphere_tracer, "trace", lambda origins, *args: traced.append(dr.width(origins)) or trace(origins, *args))
+    tiled, tiled_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
+    assert traced == [320] * 6 + [4 * 32]
+    assert tiled_evaluations == whole_evaluations
+    for one, other in zip(whole, tiled):
+        assert one.hit.any() and np.array_equal(one.depth, other.depth) and np.array_equal(one.normals, other.normals)
