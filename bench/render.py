@@ -90,7 +90,7 @@ def stage_line(stages: list[dict[str, int]]) -> str:
             f"({mean['marching, rays that hit'] / hits:.2f} per hit), {mean['marching, rays that miss']:,.0f} on the "
             f"{mean['rays that miss after evaluating']:,.0f} rays that miss after evaluating "
             f"({mean['marching, rays that miss'] / misses:.1f} each); refinement {mean['refinement']:,.0f} "
-            f"({mean['refinement'] / hits:.2f} per hit); normals at {mean['normals']:,.0f} hits")
+            f"({mean['refinement'] / hits:.2f} per hit); normals at {mean['rays that hit']:,.0f} hits")
 
 
 def median_ms(seconds: list[float]) -> float:
@@ -160,7 +160,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         decoder = grouped_decoder(evaluator)
         if decoder is not None:
             decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
-        rounds = 2
+        rounds, groups = 2, frame_groups(list(range(len(views))), pixels)
         for _ in range(rounds):  # one frame per trace and frames traced together alternate
             for _, origins, directions in views:
                 start = time.perf_counter()
@@ -169,7 +169,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                 evaluations.append(result.evaluations / pixels)
                 stages.append(result.stages)
             start, together = time.perf_counter(), 0
-            for group in frame_groups(list(range(len(views))), pixels):
+            for group in groups:
                 rays = [views[index][1:] for index in group]
                 together += trace_views(rays, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)[1]
             together_seconds.append((time.perf_counter() - start) / len(views))
@@ -177,7 +177,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         amortized = ms + 1000 * grid_seconds / 24
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
         ms_together = median_ms(together_seconds)
-        label = f"  {len(frame_groups(list(range(len(views))), pixels)[0])} frames per trace"
+        label = f"  {len(groups[0])} frames per trace"
         print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
               f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         print(stage_line(stages))

@@ -120,7 +120,7 @@ class _DifferentiableRun(torch.autograd.Function):
     @staticmethod
     def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
         sdf, ctx.layers = decoder._run(varying, readers, keep=True)
-        ctx.decoder, ctx.readers, ctx.features = decoder, readers, len(varying)
+        ctx.decoder, ctx.reads_input, ctx.features = decoder, set(readers), len(varying)
         ctx.save_for_backward(sdf)
         return sdf
 
@@ -133,7 +133,7 @@ class _DifferentiableRun(torch.autograd.Function):
         for index in reversed(range(len(ctx.layers))):
             weights, _ = ctx.layers[index]
             rows = weights @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
-            if index in ctx.readers:
+            if index in ctx.reads_input:
                 varying_gradient = varying_gradient + rows[-ctx.features:]
                 rows = rows[:-ctx.features]
             if index > 0:

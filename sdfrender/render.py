@@ -57,8 +57,9 @@ FRAMES_PER_TRACE = 4
 
 def frame_groups(frames: list[int], pixels: int) -> list[list[int]]:
     """``frames`` of ``pixels`` rays each in the groups traced together: FRAMES_PER_TRACE at a time, fewer
-    where they would be more than the tracer's WAVEFRONT_RAYS rays (a larger frame alone is traced in
-    tiles of rows), and at least one."""
+    where they would be more than the tracer's WAVEFRONT_RAYS rays, and at least one. The tracer would tile
+    a larger group anyway; but a group's frames are written only once all of it is traced, so large frames
+    go one at a time and an interrupted render keeps more of them."""
     from .sphere_tracer import WAVEFRONT_RAYS
 
     size = max(1, min(FRAMES_PER_TRACE, WAVEFRONT_RAYS // pixels))

@@ -129,7 +129,7 @@ class TraceResult:
     image: DepthNormals
     evaluations: int           # point evaluations of the SDF (marching and refinement)
     unconverged: int           # rays still marching after max_steps (drawn as misses)
-    stages: dict[str, int]     # where they went, and the normals' points (:func:`_stage_counts`)
+    stages: dict[str, int]     # where they went, and the rays that hit or missed (:func:`_stage_counts`)
 
 
 def trace(origins, directions, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
@@ -155,13 +155,10 @@ def trace_views(rays, evaluator, resolution: tuple[int, int], settings: TraceSet
 
     origins, directions = (mi.Vector3f([dr.concat([ray[part][axis] for ray in rays]) for axis in range(3)]) for part in (0, 1))
     width, height = resolution
-    rows, tile = height * len(rays), max(1, WAVEFRONT_RAYS // width)
     depth, normals, evaluations = [], [], 0
-    for first in range(0, rows, tile):
-        last = min(first + tile, rows)
-        part = dr.arange(mi.UInt32, first * width, last * width)
+    for part in _index_batches(width * height * len(rays), max(1, WAVEFRONT_RAYS // width) * width):  # whole rows
         result = trace(dr.gather(mi.Vector3f, origins, part), dr.gather(mi.Vector3f, directions, part), evaluator,
-                       (width, last - first), settings, empty_space)
+                       (width, dr.width(part) // width), settings, empty_space)
         depth.append(result.image.depth)
         normals.append(result.image.normals)
         evaluations += result.evaluations
@@ -289,12 +286,12 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
 
 def _stage_counts(marched, hit, evaluations: int) -> dict[str, int]:
     """Where a trace's ``evaluations`` went, from each ray's marching evaluations (``marched``) and whether it
-    hit: marching on rays that hit and on rays that miss, and refinement (the rest); the normals' points
-    (one forward and one backward pass per hit, not among the evaluations); the rays that hit and that
+    hit: marching on rays that hit and on rays that miss, and refinement (the rest); the rays that hit
+    (each also one forward and one backward pass for its normal, not among the evaluations) and that
     missed after evaluating."""
     marched, hit = np.array(marched), np.array(hit, bool)
     return {"marching, rays that hit": int(marched[hit].sum()), "marching, rays that miss": int(marched[~hit].sum()),
-            "refinement": evaluations - int(marched.sum()), "normals": int(hit.sum()),
+            "refinement": evaluations - int(marched.sum()),
             "rays that hit": int(hit.sum()), "rays that miss after evaluating": int((marched[~hit] > 0).sum())}
 
 
@@ -306,8 +303,7 @@ def _values_and_gradients(evaluator, points):
 
     count = dr.width(points)
     values, gradients = dr.zeros(mi.Float, count), dr.zeros(mi.Vector3f, count)
-    for start in range(0, count, NORMAL_BATCH):
-        batch = dr.arange(mi.UInt32, start, min(start + NORMAL_BATCH, count))
+    for batch in _index_batches(count, NORMAL_BATCH):
         part = dr.gather(mi.Vector3f, points, batch)
         dr.enable_grad(part)
         f = evaluator(part, True)
@@ -316,6 +312,14 @@ def _values_and_gradients(evaluator, points):
         dr.scatter(gradients, dr.grad(part), batch)
         dr.eval(values, gradients)
     return values, gradients
+
+
+def _index_batches(count: int, size: int):
+    """The indices 0 .. count - 1 as consecutive Dr.Jit UInt32 arrays of at most ``size``."""
+    import mitsuba as mi
+
+    for start in range(0, count, size):
+        yield dr.arange(mi.UInt32, start, min(start + size, count))
 
 
 def _grid_samples(empty_space, points, directions, active, settings: TraceSettings):

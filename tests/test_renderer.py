@@ -713,7 +713,7 @@ def test_a_trace_counts_where_its_evaluations_go():
     origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(0)))
     result = trace(origins, directions, AnalyticSphere(), (64, 64), TraceSettings().for_pixels(rig.pixel_footprint()))
     stages, hits = result.stages, int((result.image.depth > 0).sum())
-    assert stages["rays that hit"] == stages["normals"] == hits > 0
+    assert stages["rays that hit"] == hits > 0
     assert stages["marching, rays that hit"] >= hits  # each hit's crossing sample, at least
     assert 0 < stages["rays that miss after evaluating"] <= 64 * 64 - hits
     assert stages["marching, rays that miss"] >= stages["rays that miss after evaluating"]
