@@ -55,10 +55,16 @@ def save_checkpoint(experiment: Path, spec: ExperimentSpec, shape_ids: list[str]
     atomic_write(checkpoint_path(experiment), lambda temporary: torch.save(state, temporary))
 
 
-def read_checkpoint(experiment: Path) -> dict:
+def require_checkpoint(experiment: Path) -> Path:
+    """The experiment's checkpoint file; a :class:`CheckpointError` saying so where there is none."""
     path = checkpoint_path(experiment)
     if not path.is_file():
         raise CheckpointError(f"{experiment}: no checkpoint ({path} is missing); train first")
+    return path
+
+
+def read_checkpoint(experiment: Path) -> dict:
+    path = require_checkpoint(experiment)
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:

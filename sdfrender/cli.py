@@ -87,9 +87,12 @@ def reconstruct_command(args: argparse.Namespace) -> int:
 
 
 def evaluate_command(args: argparse.Namespace) -> int:
+    from model.checkpoint import require_checkpoint
+
     from .evaluate import evaluate
     from .reconstruct import ReconstructionLayout
 
+    require_checkpoint(args.experiment)  # before offering to reconstruct
     if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
               "defaults first", file=sys.stderr)

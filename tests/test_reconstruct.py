@@ -131,6 +131,9 @@ def test_clear_errors_for_missing_pieces(trained, tmp_path, capsys):
     assert "no split 'val'" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--quiet"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint" in err and "running 'sdfrender reconstruct'" not in err  # not offered for no experiment
 
 
 def test_fitting_a_local_variant_fits_its_mlp_too():
