@@ -76,13 +76,17 @@ def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
     assert (bf16 - fp32)[near].abs().max() < TraceSettings().band_over_error * evaluator.march_error
 
 
-def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot, renders):
-    rig = load_rig("turntable")
-    together = ShapeRenderer(rig, spot, evaluator="torch").views(list(FRAMES))
-    for alone, view in zip(renders["torch"], together):
+def assert_batch_composition_moves_rounding_only(alone_images, views):
+    """The same hit masks, and depths and normals equal up to fp32 rounding."""
+    for alone, view in zip(alone_images, views, strict=True):
         assert np.array_equal(alone.hit, view.neural.hit)
-        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5  # batch composition moves fp32 rounding only
+        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5
         assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
+
+
+def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot, renders):
+    together = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch").views(list(FRAMES))
+    assert_batch_composition_moves_rounding_only(renders["torch"], together)
 
 
 def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, monkeypatch):
@@ -90,10 +94,8 @@ def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, mon
 
     monkeypatch.setattr(sdfrender.sphere_tracer, "NORMAL_BATCH", 1000)  # a frame's hits in several passes
     batched = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch").views(list(FRAMES))
-    for alone, view in zip(renders["torch"], batched):
-        assert alone.hit.sum() > 3 * 1000 and np.array_equal(alone.hit, view.neural.hit)
-        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5  # batch composition moves fp32 rounding only
-        assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
+    assert all(alone.hit.sum() > 3 * 1000 for alone in renders["torch"])
+    assert_batch_composition_moves_rounding_only(renders["torch"], batched)
 
 
 def test_grouped_inference_in_the_torch_evaluator_changes_no_image(spot, renders):
