@@ -22,6 +22,16 @@ bound while it is at least the tracer's minimum step. That is the tracer's own
 assumption, applied at points already evaluated: on trained DeepSDFs it
 saved 20-29% of a frame's evaluations (most rays now make their first
 evaluation nearer the surface), with hit masks within 6 pixels of 65k.
+A ray whose SDF rose over its last step (it is leaving the surface, often
+after grazing it) moves farther on the same trust: along the ray to where
+it leaves the corner's ball that reaches farthest along it (the chord's
+far end, never shorter than the ball around p). On the rays that miss
+after evaluating that saved 12-28% of their marching on trained DeepSDFs.
+Rays approaching the surface keep the ball around p: a learned SDF's
+corner balls reach into it more often on their far side, and chords there
+walked 4x as many rays into the surface on the paper-size airplane (and
+through a sliver of a sphere's silhouette under a grid that overestimates
+by a minimum step; bench/HISTORY.md).
 
 A grid may be built from an approximation of the SDF (a bf16 copy of the
 network, twice as fast here) given the precise SDF beside it: it evaluates
@@ -107,16 +117,23 @@ class EmptySpaceGrid:
             values[offset] = dr.gather(mi.Float, self.corner_values, index, active)
         return values
 
-    def _corner_bound(self, points, cell, low, step_factor, active=True):
-        """max over the corners c of each point's block (``cell``, lowest corner ``low``) of
-        step_factor * (f(c) - value_error) - |p - c|: free space around p. Corner values are read for
-        ``active`` points only."""
+    def _corner_bound(self, points, cell, low, step_factor, active=True, directions=None, along_ray=False):
+        """Free space from the corners c of each point's block (``cell``, lowest corner ``low``), each
+        promising a ball of radius step_factor * (f(c) - value_error): max_c of radius - |p - c|, the ball
+        around p; where ``along_ray``, how far the ray from p along ``directions`` runs inside the ball that
+        it leaves last (where p is inside one). Corner values are read for ``active`` points only."""
         import mitsuba as mi
 
         bound = mi.Float(-dr.inf)
         for offset, value in self._corner_values(cell, active).items():
-            position = low + mi.Vector3f(*offset) * self.size
-            bound = dr.maximum(bound, step_factor * (value - self.value_error) - dr.norm(points - position))
+            from_corner = points - (low + mi.Vector3f(*offset) * self.size)
+            radius = step_factor * (value - self.value_error)
+            around = radius - dr.norm(from_corner)
+            if directions is not None:
+                along = dr.dot(from_corner, directions)
+                chord = -along + dr.safe_sqrt(along * along + radius * radius - dr.squared_norm(from_corner))
+                around = dr.select(along_ray & (around > 0), chord, around)
+            bound = dr.maximum(bound, around)
         return bound
 
     def interpolate(self, points, directions, active=True):
@@ -141,9 +158,11 @@ class EmptySpaceGrid:
             lerp(lerp(f[0, 0, 1] - f[0, 0, 0], f[0, 1, 1] - f[0, 1, 0], u.y), lerp(f[1, 0, 1] - f[1, 0, 0], f[1, 1, 1] - f[1, 1, 0], u.y), u.x))
         return value, -dr.dot(gradient, directions) / self.size
 
-    def advance(self, origins, directions, t, far, step_factor: float, min_step: float):
+    def advance(self, origins, directions, t, far, step_factor: float, min_step: float, along_chords=False):
         """Move each ray's t forward through empty blocks, and through the others by their corners' bound
-        while it is at least ``min_step``, until neither moves it or it is past far."""
+        while it is at least ``min_step``, until neither moves it or it is past far. Rays ``along_chords``
+        (a Bool per ray: leaving the surface) move by the corners' chords along the ray, the others by the
+        ball around p."""
         import mitsuba as mi
 
         def step(t):
@@ -157,7 +176,8 @@ class EmptySpaceGrid:
             # at least MIN_ADVANCE: a point that rounding (or the grid's clipping) puts outside its
             # cell has a negative exit distance, and a zero step would loop forever
             empty_step = dr.maximum(dr.maximum((k - 1.0) * self.size, exit_distance + MIN_ADVANCE), MIN_ADVANCE)
-            corner_step = self._corner_bound(points, cell, low, step_factor, active=k == 0)  # empty blocks read none
+            corner_step = self._corner_bound(points, cell, low, step_factor, active=k == 0,  # empty blocks read none
+                                             directions=directions, along_ray=along_chords)
             return dr.select(k > 0, empty_step, dr.select(corner_step >= min_step, corner_step, 0.0))
 
         def step_before_far(t):

@@ -31,7 +31,10 @@ compacted with ``dr.compress``):
    can cross a feature thinner along the ray than the step without seeing
    it. With an empty-space grid, rays skip the blocks that hold no surface
    without evaluating the SDF, and move through the others by the free
-   space their corner values promise while that is at least a minimum step.
+   space their corner values promise while that is at least a minimum step
+   (a ray whose SDF rose over its last step, leaving the surface, along the
+   ray to the far end of the corners' chords: 3-5% fewer evaluations per
+   frame on the trained DeepSDFs measured, bench/HISTORY.md).
    Where a ray leaves that walk it has no sample before it, and the grid's
    trilinear interpolation of its block's corners stands in for one: its
    value (less the grid's measured error) and its slope along the ray. Where
@@ -182,6 +185,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     t_before, f_before = Float(t), dr.full(Float, dr.inf, dr.width(ray))
     relax = dr.full(Float, settings.over_relaxation, dr.width(ray))
     risky = dr.zeros(mi.Bool, dr.width(ray))  # the last step was over-relaxed beyond the plain one
+    receding = dr.zeros(mi.Bool, dr.width(ray))  # the SDF rose over the last step: the ray leaves the surface
 
     hit = dr.zeros(mi.Bool, count)
     hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer = (dr.zeros(Float, count) for _ in range(5))
@@ -193,13 +197,13 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
             break
         o, d = dr.gather(mi.Vector3f, origins, ray), dr.gather(mi.Vector3f, directions, ray)
         if empty_space is not None:
-            advanced = empty_space.advance(o, d, t, far, settings.step_factor, settings.min_step)
+            advanced = empty_space.advance(o, d, t, far, settings.step_factor, settings.min_step, along_chords=receding)
             f_before = dr.select(advanced > t, dr.inf, f_before)  # the last sample is not adjacent any more
             t = advanced
             live = dr.compress(t < far)
             if dr.width(live) < dr.width(ray):
-                ray, far, t, t_before, f_before, relax, risky, o, d = (
-                    dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, risky, o, d))
+                ray, far, t, t_before, f_before, relax, risky, receding, o, d = (
+                    dr.gather(type(a), a, live) for a in (ray, far, t, t_before, f_before, relax, risky, receding, o, d))
             if dr.width(ray) == 0:
                 break
         adjacent = dr.isfinite(f_before)  # the last sample is the one just before this one
@@ -243,11 +247,12 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
         secant = ~failed & dr.isfinite(slope) & (slope > settings.min_secant_slope) & (secant_step > relaxed_step)
         step = dr.select(secant, secant_step, relaxed_step)
         risky = ~secant & (relaxed_step > plain_step)
+        receding = adjacent & ~failed & (f > f_before)
         keep = dr.compress(~crossed & (t < far))
-        ray, far, t_before, f_before, relax, risky = (
-            dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax, risky))
+        ray, far, t_before, f_before, relax, risky, receding = (
+            dr.gather(type(a), a, keep) for a in (ray, far, base_t, base_f, relax, risky, receding))
         t = dr.minimum(t_before + dr.gather(Float, step, keep), far)
-        dr.eval(ray, far, t, t_before, f_before, relax, risky, hit, hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer)
+        dr.eval(ray, far, t, t_before, f_before, relax, risky, receding, hit, hit_t, hit_f, hit_t_before, hit_f_before, hit_t_outer)
     unconverged = dr.width(ray)
 
     # 4. refine the hits inside their brackets [t0 (f0 >= 0), t1 (f1 < 0)]

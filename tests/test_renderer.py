@@ -93,6 +93,57 @@ def test_the_corner_bound_never_exceeds_the_free_space(shape):
     assert (bound[occupied] <= distance[occupied] + 1e-6).all()
 
 
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_the_corner_chords_stay_in_free_space(shape):
+    """A ray leaving the surface moves from p to where it leaves a corner's ball (the chord's far end):
+    never less than the ball around p, often more, and for an exact SDF every point on the way is
+    outside the surface (a wrong sign of the ray's direction or of the offset from the corner would
+    step into it)."""
+    import drjit as dr
+
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
+    directions = rng.normal(size=(200_000, 3))
+    directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
+    at = mi.Vector3f(points.T)
+    cell, index = grid._block(at)
+    low = mi.Vector3f(cell) * grid.size - 1.0
+    occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
+    around = np.array(grid._corner_bound(at, cell, low, 0.9))
+    chord = np.array(grid._corner_bound(at, cell, low, 0.9, directions=mi.Vector3f(directions.T), along_ray=True))
+    inside_a_ball = occupied & (around > 0)
+    assert inside_a_ball.sum() > 1000
+    assert (chord[inside_a_ball] >= around[inside_a_ball] - 1e-6).all()
+    assert (chord[inside_a_ball] > 2 * around[inside_a_ball]).mean() > 1 / 3
+    assert (chord[occupied & ~inside_a_ball] == around[occupied & ~inside_a_ball]).all()
+    start, direction, length = points[inside_a_ball], directions[inside_a_ball], chord[inside_a_ball, None]
+    for fraction in np.linspace(0.0, 1.0, 17):
+        assert (evaluate_numpy(sdf, start + fraction * length * direction) > 0).all()
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_corner_chords_for_rays_leaving_the_surface_change_nothing_but_the_cost(shape, monkeypatch):
+    """Without chords (every ray walks by the ball around its point) the same image, from more evaluations."""
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+
+    rig = load_rig("turntable").with_overrides(resolution=128)
+    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    chords = trace_view(sdf, rig, 2, grid)
+    advance = EmptySpaceGrid.advance
+    monkeypatch.setattr(EmptySpaceGrid, "advance", lambda *arguments, along_chords: advance(*arguments))
+    balls = trace_view(sdf, rig, 2, grid)
+    assert (chords.image.hit == balls.image.hit).all()
+    assert np.abs(chords.image.depth - balls.image.depth)[balls.image.hit].max() < 1e-5
+    assert chords.evaluations < 0.97 * balls.evaluations
+
+
 def test_a_grid_of_approximate_values_allows_for_their_measured_error():
     """Built from an SDF that overestimates the sphere's by 2e-3, with the exact one beside it, the grid
     measures that error on its corners and its corner bound stays within the true free space; without the

@@ -77,10 +77,18 @@ def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
 
 
 def assert_batch_composition_moves_rounding_only(alone_images, views):
-    """The same hit masks, and depths and normals equal up to fp32 rounding."""
-    for alone, view in zip(alone_images, views, strict=True):
+    """The same hit masks, normals equal up to fp32 rounding, and depths up to what a rounding of the SDF
+    moves them: below 1e-6 over the cosine between ray and normal (a ray meeting the surface at angle a
+    moves by df / sin(a) for a change df of the SDF; at the shipped model's most grazing hits, cosines of
+    0.006, rounding moved depths by up to 1.3e-5, their product at most 2.4e-7; bench/HISTORY.md)."""
+    from sdfrender.rigs import pixel_centre_rays
+
+    rig = load_rig("turntable")
+    for frame, alone, view in zip(FRAMES, alone_images, views, strict=True):
         assert np.array_equal(alone.hit, view.neural.hit)
-        assert np.abs(alone.depth - view.neural.depth).max() < 1e-5
+        _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
+        cosine = np.abs((alone.normals * np.array(directions).T.reshape(alone.normals.shape)).sum(-1))
+        assert (np.abs(alone.depth - view.neural.depth) * cosine).max() < 1e-6
         assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
 
 
