@@ -262,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--data", type=Path, required=True, help="dataset folder made by prepare")
     trainer.add_argument("--out", type=Path, required=True, help="experiment folder to write")
     trainer.add_argument("--split", default="train", help="split of the dataset to train on (default: train)")
-    trainer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
+    trainer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto",
+                         help="where torch trains; auto: cuda where torch sees a GPU, else cpu (default: auto)")
     trainer.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="bf16 autocast (default: fp32)")
     trainer.add_argument("--resume", action="store_true", help="continue the experiment from its last checkpoint")
     trainer.add_argument("--chunk-samples", type=int, default=8192,
@@ -302,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: README, 'Metric conventions'.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
-    evaluator.add_argument("--split", default="test", help="(default: test)")
+    evaluator.add_argument("--split", default="test", help="split of the dataset whose reconstructions to evaluate (default: test)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
     evaluator.add_argument("--evaluator", **evaluator_choice, default=DEFAULT_EVALUATOR,
@@ -372,7 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="how the tracer evaluates the network: Dr.Jit cooperative vectors, the torch module in "
                           "fp32, or torch marching in bf16 with fp32 near the surface; auto: torch-bf16 where the CPU "
                           "has AMX, else torch (default: auto)")
-    renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto", help="(default: auto)")
+    renderer.add_argument("--device", choices=["cpu", "cuda", "auto"], default="auto",
+                          help="Mitsuba and Dr.Jit backend: cpu (llvm_ad_rgb), cuda (cuda_ad_rgb); auto: cuda where "
+                               "Dr.Jit has a CUDA backend, else cpu (default: auto)")
     renderer.add_argument("--out", type=Path, help="output folder (default: EXP/renders/<shape>/<rig>, or renders/<mesh>/<rig>)")
     renderer.add_argument("--quiet", action="store_true", help="no progress bar")
     renderer.set_defaults(run=render_command)
