@@ -42,6 +42,45 @@ def trace_view(evaluator, rig: Rig, frame: int, empty_space=None, **settings):
                  empty_space=empty_space)
 
 
+def analytic(shape: str):
+    """The analytic test shape named "sphere" or "torus"."""
+    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus
+
+    return AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+
+
+def exact_grid(sdf):
+    """The empty-space grid of an analytic SDF, from its exact values."""
+    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.sdf_evaluators import evaluate_numpy
+
+    return EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+
+
+def occupied_and_corner_bound(grid, points: np.ndarray, step_factor: float, directions: np.ndarray | None = None):
+    """For (N, 3) points: whether each lies in a block that may hold surface, and the grid's corner bound
+    there (with (N, 3) ``directions``, along those rays: the chords)."""
+    import drjit as dr
+
+    at = mi.Vector3f(points.T)
+    cell, index = grid._block(at)
+    occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
+    along = {} if directions is None else {"directions": mi.Vector3f(directions.T), "along_ray": True}
+    return occupied, np.array(grid._corner_bound(at, cell, mi.Vector3f(cell) * grid.size - 1.0, step_factor, **along))
+
+
+def random_directions(rng, count: int) -> np.ndarray:
+    """(count, 3) float32 unit vectors, uniform over the sphere."""
+    directions = rng.normal(size=(count, 3))
+    return (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
+
+
+def ray_cosines(rig: Rig, frame: int, normals: np.ndarray) -> np.ndarray:
+    """|cos| between each pixel-centre ray of the rig's frame and the (H, W, 3) normals there."""
+    _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
+    return np.abs((normals * np.array(directions).T.reshape(normals.shape)).sum(-1))
+
+
 @pytest.mark.parametrize("frame", [0, 5])
 def test_traced_analytic_sphere_matches_mitsuba_sphere(frame):
     from sdfrender.sdf_evaluators import AnalyticSphere
@@ -76,18 +115,11 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
 def test_the_corner_bound_never_exceeds_the_free_space(shape):
     """Inside blocks that may hold surface the walk moves by max_c(0.9 f(c) - |p - c|), which for an
     exact SDF is at most the distance to the surface (a mix-up of the corners' order would break it)."""
-    import drjit as dr
+    from sdfrender.sdf_evaluators import evaluate_numpy
 
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
-
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
-    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sdf = analytic(shape)
     points = np.random.default_rng(0).uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
-    at = mi.Vector3f(points.T)
-    cell, index = grid._block(at)
-    occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
-    bound = np.array(grid._corner_bound(at, cell, mi.Vector3f(cell) * grid.size - 1.0, 0.9))
+    occupied, bound = occupied_and_corner_bound(exact_grid(sdf), points, 0.9)
     distance = np.abs(evaluate_numpy(sdf, points))
     assert occupied.sum() > 1000 and (bound[occupied] > 0.01).any()
     assert (bound[occupied] <= distance[occupied] + 1e-6).all()
@@ -99,23 +131,15 @@ def test_the_corner_chords_stay_in_free_space(shape):
     never less than the ball around p, often more, and for an exact SDF every point on the way is
     outside the surface (a wrong sign of the ray's direction or of the offset from the corner would
     step into it)."""
-    import drjit as dr
+    from sdfrender.sdf_evaluators import evaluate_numpy
 
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
-
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
-    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sdf = analytic(shape)
+    grid = exact_grid(sdf)
     rng = np.random.default_rng(0)
     points = rng.uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
-    directions = rng.normal(size=(200_000, 3))
-    directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
-    at = mi.Vector3f(points.T)
-    cell, index = grid._block(at)
-    low = mi.Vector3f(cell) * grid.size - 1.0
-    occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
-    around = np.array(grid._corner_bound(at, cell, low, 0.9))
-    chord = np.array(grid._corner_bound(at, cell, low, 0.9, directions=mi.Vector3f(directions.T), along_ray=True))
+    directions = random_directions(rng, 200_000)
+    occupied, around = occupied_and_corner_bound(grid, points, 0.9)
+    _, chord = occupied_and_corner_bound(grid, points, 0.9, directions)
     inside_a_ball = occupied & (around > 0)
     assert inside_a_ball.sum() > 1000
     assert (chord[inside_a_ball] >= around[inside_a_ball] - 1e-6).all()
@@ -130,11 +154,10 @@ def test_the_corner_chords_stay_in_free_space(shape):
 def test_corner_chords_for_rays_leaving_the_surface_change_nothing_but_the_cost(shape, monkeypatch):
     """Without chords (every ray walks by the ball around its point) the same image, from more evaluations."""
     from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
-    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sdf = analytic(shape)
+    grid = exact_grid(sdf)
     chords = trace_view(sdf, rig, 2, grid)
     advance = EmptySpaceGrid.advance
     monkeypatch.setattr(EmptySpaceGrid, "advance", lambda *arguments, along_chords: advance(*arguments))
@@ -148,8 +171,6 @@ def test_a_grid_of_approximate_values_allows_for_their_measured_error():
     """Built from an SDF that overestimates the sphere's by 2e-3, with the exact one beside it, the grid
     measures that error on its corners and its corner bound stays within the true free space; without the
     exact SDF it trusts the values as they are and exceeds it."""
-    import drjit as dr
-
     from sdfrender.empty_space import EmptySpaceGrid
     from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
 
@@ -168,12 +189,9 @@ def test_a_grid_of_approximate_values_allows_for_their_measured_error():
     finer = EmptySpaceGrid.from_sdf(overestimate, blocks=256, coarse_blocks=(2, 2, 2), precise_sdf=exact)
     assert finer.value_error == pytest.approx(2e-3, rel=1e-3)
     points = np.random.default_rng(0).uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
-    at = mi.Vector3f(points.T)
     distance = np.abs(exact(points))
     for grid, within in ((allowing, True), (trusting, False)):
-        cell, index = grid._block(at)
-        occupied = np.array(dr.gather(mi.Float, grid.clearance, index)) == 0
-        bound = np.array(grid._corner_bound(at, cell, mi.Vector3f(cell) * grid.size - 1.0, 1.0))
+        occupied, bound = occupied_and_corner_bound(grid, points, 1.0)
         assert (bound[occupied] <= distance[occupied] + 1e-6).all() == within
 
 
@@ -209,10 +227,10 @@ def test_the_corner_bound_changes_nothing_but_the_cost(shape):
     that may hold surface; with them, the same image from fewer evaluations."""
     from model.meshing import surface_blocks
     from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
+    from sdfrender.sdf_evaluators import evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
+    sdf = analytic(shape)
     found = surface_blocks(lambda points: evaluate_numpy(sdf, points), 128, 1.5, (2, 2), 0.1)
     bounded = trace_view(sdf, rig, 2, EmptySpaceGrid(found.may_hold_surface, found.corners, 0))
     unbounded = trace_view(sdf, rig, 2, EmptySpaceGrid(found.may_hold_surface, np.zeros_like(found.corners), 0))
@@ -227,19 +245,16 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
 
     Depths agree to 1e-5 wherever a ray meets the surface at more than 3 degrees; on rays grazing it
     refinement stops at |f| < refine_tolerance, which leaves the depth uncertain by that over the cosine."""
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
     from sdfrender.sphere_tracer import TraceSettings
 
     rig = load_rig("turntable").with_overrides(resolution=128)
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
-    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sdf = analytic(shape)
+    grid = exact_grid(sdf)
     sphere_steps = trace_view(sdf, rig, 2, grid, max_secant_step=0.0)
     secant_steps = trace_view(sdf, rig, 2, grid)
     hit = secant_steps.image.hit
     assert (sphere_steps.image.hit == hit).all()
-    _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(2)))
-    cosine = np.abs((secant_steps.image.normals * np.array(directions).T.reshape(128, 128, 3)).sum(-1))[hit]
+    cosine = ray_cosines(rig, 2, secant_steps.image.normals)[hit]
     difference = np.abs(sphere_steps.image.depth - secant_steps.image.depth)[hit]
     assert difference[cosine > np.sin(np.radians(3))].max() < 1e-5
     assert (difference < TraceSettings().refine_tolerance / cosine).all()
@@ -258,8 +273,7 @@ def test_the_grid_interpolation_is_exact_for_a_linear_field():
     grid = EmptySpaceGrid(np.ones((blocks,) * 3, bool), corners, 0)
     rng = np.random.default_rng(0)
     points = rng.uniform(-1.0, 1.0, (10_000, 3)).astype(np.float32)
-    directions = rng.normal(size=(10_000, 3))
-    directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
+    directions = random_directions(rng, 10_000)
     value, falloff = (np.array(part) for part in grid.interpolate(mi.Vector3f(points.T), mi.Vector3f(directions.T)))
     assert np.abs(value - (points @ gradient + offset)).max() < 1e-5
     assert np.abs(falloff + directions @ gradient).max() < 1e-4
@@ -273,11 +287,10 @@ def test_grid_samples_where_rays_leave_the_walk_change_nothing_but_the_cost(shap
     import drjit as dr
 
     from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus, evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
-    sdf = AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
-    grid = EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
+    sdf = analytic(shape)
+    grid = exact_grid(sdf)
     interpolate = EmptySpaceGrid.interpolate
     with_jumps = trace_view(sdf, rig, 2, grid)
     monkeypatch.setattr(EmptySpaceGrid, "interpolate", lambda self, points, directions, active=True: (

@@ -17,6 +17,7 @@ from sdfrender.render_backend import use_backend  # noqa: E402
 from sdfrender.rigs import load_rig  # noqa: E402
 from sdfrender.sdf_evaluators import EVALUATORS  # noqa: E402
 from sdfrender.shipped_default import shipped_experiment  # noqa: E402
+from tests.test_renderer import ray_cosines  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)
 
@@ -81,13 +82,10 @@ def assert_batch_composition_moves_rounding_only(alone_images, views):
     moves them: below 1e-6 over the cosine between ray and normal (a ray meeting the surface at angle a
     moves by df / sin(a) for a change df of the SDF; at the shipped model's most grazing hits, cosines of
     0.006, rounding moved depths by up to 1.3e-5, their product at most 2.4e-7; bench/HISTORY.md)."""
-    from sdfrender.rigs import pixel_centre_rays
-
     rig = load_rig("turntable")
     for frame, alone, view in zip(FRAMES, alone_images, views, strict=True):
         assert np.array_equal(alone.hit, view.neural.hit)
-        _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
-        cosine = np.abs((alone.normals * np.array(directions).T.reshape(alone.normals.shape)).sum(-1))
+        cosine = ray_cosines(rig, frame, alone.normals)
         assert (np.abs(alone.depth - view.neural.depth) * cosine).max() < 1e-6
         assert np.abs(alone.normals - view.neural.normals).max() < 1e-5
 
