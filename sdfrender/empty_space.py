@@ -158,11 +158,11 @@ class EmptySpaceGrid:
             lerp(lerp(f[0, 0, 1] - f[0, 0, 0], f[0, 1, 1] - f[0, 1, 0], u.y), lerp(f[1, 0, 1] - f[1, 0, 0], f[1, 1, 1] - f[1, 1, 0], u.y), u.x))
         return value, -dr.dot(gradient, directions) / self.size
 
-    def advance(self, origins, directions, t, far, step_factor: float, min_step: float, along_chords=False):
+    def advance(self, origins, directions, t, far, step_factor: float, min_step: float, along_chords=None):
         """Move each ray's t forward through empty blocks, and through the others by their corners' bound
         while it is at least ``min_step``, until neither moves it or it is past far. Rays ``along_chords``
-        (a Bool per ray: leaving the surface) move by the corners' chords along the ray, the others by the
-        ball around p."""
+        (a Bool per ray: leaving the surface) move by the corners' chords along the ray, the others (all
+        where it is None) by the ball around p."""
         import mitsuba as mi
 
         def step(t):
@@ -177,7 +177,7 @@ class EmptySpaceGrid:
             # cell has a negative exit distance, and a zero step would loop forever
             empty_step = dr.maximum(dr.maximum((k - 1.0) * self.size, exit_distance + MIN_ADVANCE), MIN_ADVANCE)
             corner_step = self._corner_bound(points, cell, low, step_factor, active=k == 0,  # empty blocks read none
-                                             directions=directions, along_ray=along_chords)
+                                             directions=None if along_chords is None else directions, along_ray=along_chords)
             return dr.select(k > 0, empty_step, dr.select(corner_step >= min_step, corner_step, 0.0))
 
         def step_before_far(t):
