@@ -117,11 +117,12 @@ class EmptySpaceGrid:
             values[offset] = dr.gather(mi.Float, self.corner_values, index, active)
         return values
 
-    def _corner_bound(self, points, cell, low, step_factor, active=True, directions=None, along_ray=False):
+    def _corner_bound(self, points, cell, low, step_factor, active=True, directions=None, along_ray=None):
         """Free space from the corners c of each point's block (``cell``, lowest corner ``low``), each
         promising a ball of radius step_factor * (f(c) - value_error): max_c of radius - |p - c|, the ball
-        around p; where ``along_ray``, how far the ray from p along ``directions`` runs inside the ball that
-        it leaves last (where p is inside one). Corner values are read for ``active`` points only."""
+        around p; where ``along_ray`` (a Bool per point, or None: nowhere), how far the ray from p along
+        ``directions`` runs inside the ball that it leaves last (where p is inside one). Corner values are
+        read for ``active`` points only."""
         import mitsuba as mi
 
         bound = mi.Float(-dr.inf)
@@ -129,7 +130,7 @@ class EmptySpaceGrid:
             from_corner = points - (low + mi.Vector3f(*offset) * self.size)
             radius = step_factor * (value - self.value_error)
             around = radius - dr.norm(from_corner)
-            if directions is not None:
+            if along_ray is not None:
                 along = dr.dot(from_corner, directions)
                 chord = -along + dr.safe_sqrt(along * along + radius * radius - dr.squared_norm(from_corner))
                 around = dr.select(along_ray & (around > 0), chord, around)
@@ -177,7 +178,7 @@ class EmptySpaceGrid:
             # cell has a negative exit distance, and a zero step would loop forever
             empty_step = dr.maximum(dr.maximum((k - 1.0) * self.size, exit_distance + MIN_ADVANCE), MIN_ADVANCE)
             corner_step = self._corner_bound(points, cell, low, step_factor, active=k == 0,  # empty blocks read none
-                                             directions=None if along_chords is None else directions, along_ray=along_chords)
+                                             directions=directions, along_ray=along_chords)
             return dr.select(k > 0, empty_step, dr.select(corner_step >= min_step, corner_step, 0.0))
 
         def step_before_far(t):
