@@ -6,19 +6,21 @@ first training shape, over --frames views of the turntable rig, in one run:
   (rays clipped to the unit sphere, step = f, hit at f < 1e-3, 128 steps,
   active rays compacted, normals by autograd), fp32;
 - sdfrender's tracer with each evaluator (coopvec, torch, torch-bf16), with
-  empty-space skipping, a frame per trace and (as `sdfrender render` does)
-  the frames it traces together (FRAMES_PER_TRACE up to 1024^2; mean ms per
-  frame; the two alternate, twice, and the gain is against the mean of single
-  frames); the grid's one-off
-  cost per shape is printed apart and amortized over a 24-frame turntable;
+  empty-space skipping: a frame per trace, and the rig's whole turntable
+  traced as `sdfrender render` traces it (FRAMES_PER_TRACE frames together,
+  fewer from 512^2; mean ms per frame, between two rounds of the single
+  frames, and its gain against their mean); the grid's one-off cost per
+  shape is printed apart and amortized over the turntable;
 - Mitsuba's render of the shape's marching-cubes mesh (the GT path).
 Per evaluator, where a frame's evaluations go (marching on the rays that hit
 and on those that miss, refinement, and the normals' points; the tracer's own
 counts). Also the largest bf16-vs-fp32 SDF difference near the surface (what the
 tracer's precise band must exceed), and for the fp32 torch evaluator its
-frame's network arithmetic (its grouped inference counts its multiply-adds,
-model.grouped_inference) against this run's best fp32 GEMM rate (the least
-time its matmuls can take here). Medians over frames.
+turntable's network arithmetic per frame (its grouped inference counts its
+multiply-adds, model.grouped_inference) against this run's best fp32 GEMM
+rate (the least time its matmuls can take here). Medians over frames;
+--frames views, evenly spaced over the turntable, for the single frames and
+the baseline.
 
     python bench/render.py EXP [EXP ...] [--frames 4] [--resolution 256] [--skip-coopvec]
 """
@@ -104,12 +106,12 @@ def grouped_decoder(evaluator) -> GroupedDecoder | None:
     return decoder if isinstance(decoder, GroupedDecoder) else None
 
 
-def arithmetic_bound(decoder: GroupedDecoder, frames: int) -> str:
-    """A frame's network arithmetic, from the grouped decoder's count of its multiply-adds (forward passes,
-    and the normals' backward pass) over ``frames`` frames, and the time this machine's matmuls take for
-    it at their best rate."""
-    flop, rate = 2 * decoder.multiply_adds / frames, gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
-    return (f"    (its network arithmetic: about {flop / 1e9:.0f} GFLOP per frame, {decoder.multiply_adds / decoder.dense_multiply_adds:.2f} "
+def arithmetic_bound(multiply_adds: int, dense_multiply_adds: int, frames: int) -> str:
+    """A frame's network arithmetic, from a grouped decoder's count of its multiply-adds (forward passes, and
+    the normals' backward pass) over ``frames`` frames and of the whole network's for the same points, and
+    the time this machine's matmuls take for it at their best rate."""
+    flop, rate = 2 * multiply_adds / frames, gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
+    return (f"    (the turntable's network arithmetic: about {flop / 1e9:.0f} GFLOP per frame, {multiply_adds / dense_multiply_adds:.2f} "
             f"of the whole network's for the same points; at this run's best fp32 GEMM rate, 4096 x 512 x 512: "
             f"{rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")
 
@@ -150,44 +152,46 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     print(f"  (pixels hit per frame: {int(np.median(hits))} of {pixels})")
 
     settings = TraceSettings().for_pixels(rig.pixel_footprint())  # as `sdfrender render` traces this rig
+    groups = frame_groups(list(range(rig.frames)), pixels)  # ... and groups its frames
+    turntable = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in range(rig.frames)]
     for name in evaluators:
         evaluator = make_evaluator(name, field)
         start = time.perf_counter()
         grid = prepare_for_tracing(evaluator)
         grid_seconds = time.perf_counter() - start
-        trace(views[0][1], views[0][2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
-        seconds, evaluations, together_seconds, stages = [], [], [], []
+        trace_views(turntable[:2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
+        seconds, evaluations, stages = [], [], []
         decoder = grouped_decoder(evaluator)
-        if decoder is not None:
-            decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over this loop's frames
-        rounds, groups = 2, frame_groups(list(range(len(views))), pixels)
-        for _ in range(rounds):  # one frame per trace and frames traced together alternate
+        for turn in range(2):  # single frames, the turntable, single frames again
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
                 stages.append(result.stages)
-            start, together = time.perf_counter(), 0
-            for group in groups:
-                rays = [views[index][1:] for index in group]
-                together += trace_views(rays, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)[1]
-            together_seconds.append((time.perf_counter() - start) / len(views))
+            if turn == 0:
+                if decoder is not None:
+                    decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over the turntable
+                start, together = time.perf_counter(), 0
+                for group in groups:
+                    together += trace_views([turntable[frame] for frame in group], evaluator, (rig.resolution,) * 2,
+                                            settings, empty_space=grid)[1]
+                ms_together = 1000 * (time.perf_counter() - start) / rig.frames
+                multiply_adds = (decoder.multiply_adds, decoder.dense_multiply_adds) if decoder is not None else None
         ms = median_ms(seconds)
-        amortized = ms + 1000 * grid_seconds / 24
+        amortized = ms_together + 1000 * grid_seconds / rig.frames
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
-        ms_together = median_ms(together_seconds)
-        label = f"  {len(groups[0])} frames per trace"
-        print(f"{label:<34}{ms_together:>10.0f}{together / pixels / len(views):>10.2f}{baseline / ms_together:>12.2f}x"
-              f"   (one per trace, mean over the same frames: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
+        label = f"  {rig.frames}-frame turntable, {len(groups[0])} per trace"
+        print(f"{label:<34}{ms_together:>10.0f}{together / pixels / rig.frames:>10.2f}{baseline / ms_together:>12.2f}x"
+              f"   (the single frames' mean: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         print(stage_line(stages))
         if getattr(evaluator, "march_error", 0.0):
             print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, "
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
-              f"per frame of a 24-frame turntable: {amortized:.0f} ms, {baseline / amortized:.2f}x")
+              f"per frame of the turntable with it: {amortized:.0f} ms, {baseline / amortized:.2f}x")
         if decoder is not None and evaluator.march_is_precise:  # all its evaluations counted
-            print(arithmetic_bound(decoder, rounds * 2 * len(views)))  # each round traces every view twice
+            print(arithmetic_bound(*multiply_adds, rig.frames))
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)

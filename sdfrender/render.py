@@ -10,7 +10,8 @@ shows GT, neural and the normal error side by side (at most ``GIF_PANEL_SIZE``
 pixels high; the frames' own images keep the rig's resolution); ``OUT/render.json``
 records the rig, the evaluator, per-frame timings, SDF evaluations and image
 metrics (:mod:`sdfrender.image_metrics`); frames are traced ``FRAMES_PER_TRACE``
-at a time (one at a time from 2048^2, in tiles of rows beyond: :func:`frame_groups`), so a frame's neural
+at a time, a 24-frame turntable at 256^2 in one wavefront (fewer from 512^2, where a wavefront's rays
+run out; one at a time from 2048^2, in tiles of rows beyond: :func:`frame_groups`), so a frame's neural
 seconds and evaluations are its group's share.
 
 A render resumes: ``render.json`` is rewritten after every frame,
@@ -49,10 +50,12 @@ class RenderError(ValueError):
 
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
-# frames traced in one wavefront (ShapeRenderer.views): bf16 frames 1.02-1.27x (paper-size) and 1.51x
-# (CPU-size) faster with 4 than one at a time, the same images (bench/HISTORY.md), and at 512^2 fp32
-# frames 1.14x; fewer where they would be more than the tracer's WAVEFRONT_RAYS
-FRAMES_PER_TRACE = 4
+# frames traced in one wavefront (ShapeRenderer.views), fewer where they would be more than the tracer's
+# WAVEFRONT_RAYS: the last rays of every frame share the network's calls, and the more points a call
+# holds, the more compact its runs and the fewer units each multiplies (model.grouped_inference). The
+# same images; a 24-frame paper-size turntable traced whole took 0.46 of the dense multiply-adds against
+# 0.51 in groups of 4, and frames were 1.03-1.24x faster (the shipped model's 1.02-1.33x; bench/HISTORY.md)
+FRAMES_PER_TRACE = 24
 
 
 def frame_groups(frames: list[int], pixels: int) -> list[list[int]]:
@@ -258,7 +261,11 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
             "occupied_fraction": renderer.grid.occupied_fraction, "value_error": renderer.grid.value_error,
         } if renderer.grid else None
     for group in frame_groups(missing, rig.resolution**2):
-        for frame, view in zip(group, renderer.views(group)):
+        together = f"frames {group[0]}-{group[-1]} together" if len(group) > 1 else f"frame {group[0]}"
+        bar.set_postfix_str(f"rendering {together}")
+        views = renderer.views(group)
+        bar.set_postfix_str("")
+        for frame, view in zip(group, views):
             folder = frame_folder(out, frame)
             records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))
             _write_report(out, report, records)

@@ -667,6 +667,7 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
 
     bob, spot = (load_shape(shipped_experiment(), shape) for shape in ("cc0/bob", "cc0/spot"))
     six = load_rig("turntable").with_overrides(frames=6, resolution=32)
+    monkeypatch.setattr(sdfrender.render, "FRAMES_PER_TRACE", 4)  # two groups, so a render can stop between them
 
     def render(out, shape, rig=six):
         return sdfrender.render.render_turntable(rig, out, shape.field, shape.gt_mesh, "torch", label="cc0/bob",
@@ -757,7 +758,8 @@ def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monke
     from sdfrender.render import frame_groups
     from sdfrender.shipped_default import shipped_experiment
 
-    assert frame_groups(list(range(6)), 1024**2) == [[0, 1, 2, 3], [4, 5]] == frame_groups(list(range(6)), 32**2)
+    assert frame_groups(list(range(6)), 1024**2) == [[0, 1, 2, 3], [4, 5]]  # the wavefront's rays run out
+    assert frame_groups(list(range(30)), 32**2) == [list(range(24)), list(range(24, 30))] == frame_groups(list(range(30)), 256**2)
     assert frame_groups([0, 1, 2], 2048**2) == [[0], [1], [2]] == frame_groups([0, 1, 2], 4096**2)
     traced, views = [], sdfrender.render.ShapeRenderer.views
     monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
