@@ -106,12 +106,12 @@ def grouped_decoder(evaluator) -> GroupedDecoder | None:
     return decoder if isinstance(decoder, GroupedDecoder) else None
 
 
-def arithmetic_bound(multiply_adds: int, dense_multiply_adds: int, frames: int) -> str:
-    """A frame's network arithmetic, from a grouped decoder's count of its multiply-adds (forward passes, and
-    the normals' backward pass) over ``frames`` frames and of the whole network's for the same points, and
-    the time this machine's matmuls take for it at their best rate."""
-    flop, rate = 2 * multiply_adds / frames, gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
-    return (f"    (the turntable's network arithmetic: about {flop / 1e9:.0f} GFLOP per frame, {multiply_adds / dense_multiply_adds:.2f} "
+def arithmetic_bound(decoder: GroupedDecoder, frames: int) -> str:
+    """A frame's network arithmetic, from the grouped decoder's count of its multiply-adds (forward passes,
+    and the normals' backward pass) over ``frames`` frames, and the time this machine's matmuls take for
+    it at their best rate."""
+    flop, rate = 2 * decoder.multiply_adds / frames, gemm_peak(torch.float32, repeats=10, shapes=((4096, 512, 512),))
+    return (f"    (the turntable's network arithmetic: about {flop / 1e9:.0f} GFLOP per frame, {decoder.multiply_adds / decoder.dense_multiply_adds:.2f} "
             f"of the whole network's for the same points; at this run's best fp32 GEMM rate, 4096 x 512 x 512: "
             f"{rate / 1e9:.0f} GFLOP/s, about {1000 * flop / rate:.0f} ms of matmuls)")
 
@@ -161,23 +161,27 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         grid_seconds = time.perf_counter() - start
         trace_views(turntable[:2], evaluator, (rig.resolution,) * 2, settings, empty_space=grid)  # compile / warm up
         seconds, evaluations, stages = [], [], []
-        decoder = grouped_decoder(evaluator)
-        for turn in range(2):  # single frames, the turntable, single frames again
+
+        def single_frames():
             for _, origins, directions in views:
                 start = time.perf_counter()
                 result = trace(origins, directions, evaluator, (rig.resolution,) * 2, settings, empty_space=grid)
                 seconds.append(time.perf_counter() - start)
                 evaluations.append(result.evaluations / pixels)
                 stages.append(result.stages)
-            if turn == 0:
-                if decoder is not None:
-                    decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over the turntable
-                start, together = time.perf_counter(), 0
-                for group in groups:
-                    together += trace_views([turntable[frame] for frame in group], evaluator, (rig.resolution,) * 2,
-                                            settings, empty_space=grid)[1]
-                ms_together = 1000 * (time.perf_counter() - start) / rig.frames
-                multiply_adds = (decoder.multiply_adds, decoder.dense_multiply_adds) if decoder is not None else None
+
+        single_frames()
+        decoder = grouped_decoder(evaluator)
+        if decoder is not None:
+            decoder.multiply_adds = decoder.dense_multiply_adds = 0  # counted over the turntable
+        start, together = time.perf_counter(), 0
+        for group in groups:
+            together += trace_views([turntable[frame] for frame in group], evaluator, (rig.resolution,) * 2,
+                                    settings, empty_space=grid)[1]
+        ms_together = 1000 * (time.perf_counter() - start) / rig.frames
+        # read now: the single frames after it would add to the count
+        arithmetic = arithmetic_bound(decoder, rig.frames) if decoder is not None and evaluator.march_is_precise else None
+        single_frames()  # the turntable between two rounds of single frames
         ms = median_ms(seconds)
         amortized = ms_together + 1000 * grid_seconds / rig.frames
         print(f"{'sdfrender tracer, ' + name:<34}{ms:>10.0f}{np.median(evaluations):>10.2f}{baseline / ms:>12.2f}x")
@@ -190,8 +194,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
               f"per frame of the turntable with it: {amortized:.0f} ms, {baseline / amortized:.2f}x")
-        if decoder is not None and evaluator.march_is_precise:  # all its evaluations counted
-            print(arithmetic_bound(*multiply_adds, rig.frames))
+        if arithmetic:  # all its evaluations counted
+            print(arithmetic)
 
     mesh = extract_mesh(fp32.evaluate, 256)
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
