@@ -123,11 +123,8 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     size = f"{len(network.hidden)}x{max(network.hidden)}, latent {network.latent_size}"
     print(f"\n{experiment} ({size}), shape {shape_ids[0]}, {frames} frames at {rig.resolution}^2")
     pixels = rig.resolution**2
-    views = []
-    for frame in range(frames):
-        sensor_dict = rig.sensor_dict(frame * rig.frames // frames)
-        origins, directions = pixel_centre_rays(mi.load_dict(sensor_dict))
-        views.append((sensor_dict, origins, directions))
+    turntable = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in range(rig.frames)]
+    views = [(rig.sensor_dict(frame), *turntable[frame]) for frame in (index * rig.frames // frames for index in range(frames))]
 
     near_surface = np.random.default_rng(0).uniform(-1, 1, (200000, 3)).astype(np.float32)
     fp32 = field.for_inference(torch.float32)
@@ -153,7 +150,6 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
 
     settings = TraceSettings().for_pixels(rig.pixel_footprint())  # as `sdfrender render` traces this rig
     groups = frame_groups(list(range(rig.frames)), pixels)  # ... and groups its frames
-    turntable = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in range(rig.frames)]
     for name in evaluators:
         evaluator = make_evaluator(name, field)
         start = time.perf_counter()
