@@ -16,7 +16,10 @@ Activations run transposed, units x points, so a run's active units are
 rows of its activations and of the transposed weights (gathered as whole
 rows). A gradient with respect to the points goes back through each run's
 active units alone (:class:`_DifferentiableRun`), so the normals' backward
-pass costs less than its forward pass. A :class:`GroupedDecoder` evaluates
+pass costs less than its forward pass. It is computed in the run's forward
+pass, while the run's weights and activations are in the cache, so nothing
+per layer is kept for autograd's backward pass (a paper-size normal pass of
+2^17 points: 1.47x faster, 81 MB against 1053 MB; bench/HISTORY.md). A :class:`GroupedDecoder` evaluates
 the points in the order given; :class:`model.field.ShapeField` sorts them
 in Morton order first (:func:`morton_order`).
 """
@@ -79,10 +82,9 @@ class GroupedDecoder(nn.Module):
         varying = torch.cat([part_weight for part, part_weight in zip(inputs, columns) if part.shape[-2] == points], dim=1)
         return varying.t().contiguous(), bias + sum(shared, torch.zeros_like(bias[:, 0]))[:, None]
 
-    def _run(self, varying: torch.Tensor, readers: dict, keep: bool = False) -> tuple[torch.Tensor, list]:
-        """SDF (n,) of one run (``varying``: its points' input parts, (features, n)). With ``keep``, per layer what
-        its backward pass needs: the weights joining its input rows to its active outputs (inputs, active), and
-        where those outputs are positive (active, n); the last layer's are its weights and None."""
+    def _run(self, varying: torch.Tensor, readers: dict, gradient: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """SDF (n,) of one run (``varying``: its points' input parts, (features, n)) and, with ``gradient``,
+        each point's SDF gradient with respect to its input parts (features, n), else None."""
         x, points, kept = None, varying.shape[1], []
         multiply_adds = dense_multiply_adds = 0  # added to the module's counters once per run (its setattr is slow)
         for index, (previous_weight, _, bias) in enumerate(self.weights):
@@ -94,52 +96,61 @@ class GroupedDecoder(nn.Module):
             weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
             dense_rows = len(previous_weight) + (len(input_weight) if index in readers else 0)
             multiply_adds += weight_rows.numel() * points
-            dense_multiply_adds += (2 if keep else 1) * dense_rows * weight_rows.shape[1] * points
+            dense_multiply_adds += (2 if gradient else 1) * dense_rows * weight_rows.shape[1] * points
             z = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
             if index == len(self.weights) - 1:
-                if keep:
+                sdf = torch.tanh(z[0])
+                if gradient:
                     kept.append((weight_rows, None))
+                    multiply_adds += sum(weights.numel() for weights, _ in kept) * points
                 self.multiply_adds += multiply_adds
                 self.dense_multiply_adds += dense_multiply_adds
-                return torch.tanh(z[0]), kept
+                return sdf, self._point_gradient(sdf, kept, set(readers), len(varying)) if gradient else None
             z = torch.relu_(z)
             # the units active (or NaN) at some point of the run: ReLU outputs are >= 0, so a row's sum is
             # non-zero exactly there (NaN included), and it is 15x faster than any() here
             active = z.sum(dim=1).nonzero()[:, 0]
             x = z.index_select(0, active)
-            if keep:
-                kept.append((weight_rows.index_select(1, active), x > 0))
+            if gradient:
+                kept.append((weight_rows.index_select(1, active), x))
+
+    @staticmethod
+    def _point_gradient(sdf: torch.Tensor, kept: list, reads_input: set, features: int) -> torch.Tensor:
+        """Each point's SDF gradient with respect to its input parts (features, n), back through the run's
+        active units alone: ``kept`` holds per layer the weights joining its input rows to its active outputs
+        (inputs, active) and those outputs (active, n), the last layer's its weights and None; ``reads_input``: the
+        layers that read the input's parts."""
+        gradient = (1 - sdf * sdf)[None]  # with respect to the last layer's outputs, (1, n)
+        varying_gradient = 0
+        for index in reversed(range(len(kept))):
+            rows = kept[index][0] @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
+            if index in reads_input:
+                varying_gradient = varying_gradient + rows[-features:]
+                rows = rows[:-features]
+            if index > 0:
+                gradient = torch.ops.aten.threshold_backward(rows, kept[index - 1][1], 0)  # through the ReLU: zero where its output is zero
+        return varying_gradient
 
 
 class _DifferentiableRun(torch.autograd.Function):
     """One run of :class:`GroupedDecoder` whose gradient with respect to its points' input parts goes back
     through the active units alone: autograd through the forward's ops would multiply every output row of
     each layer again, the zero gradients of its inactive units included (as many multiply-adds as the
-    forward pass, against 0.52 of them on the paper-size DeepSDF's normals; bench/HISTORY.md)."""
+    forward pass, against 0.52 of them on the paper-size DeepSDF's normals; bench/HISTORY.md). Each
+    point's SDF depends on its own inputs alone, so the forward pass computes every point's gradient while
+    the run's weights and activations are at hand, and the backward pass only scales it."""
 
     @staticmethod
     def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
-        sdf, ctx.layers = decoder._run(varying, readers, keep=True)
-        ctx.decoder, ctx.reads_input, ctx.features = decoder, set(readers), len(varying)
-        ctx.save_for_backward(sdf)
+        sdf, gradient = decoder._run(varying, readers, gradient=True)
+        ctx.save_for_backward(gradient)
         return sdf
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor):
-        (sdf,) = ctx.saved_tensors
-        gradient = (grad * (1 - sdf * sdf))[None]  # with respect to the last layer's outputs, (1, n)
-        varying_gradient = 0
-        for index in reversed(range(len(ctx.layers))):
-            weights, _ = ctx.layers[index]
-            rows = weights @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
-            if index in ctx.reads_input:
-                varying_gradient = varying_gradient + rows[-ctx.features:]
-                rows = rows[:-ctx.features]
-            if index > 0:
-                gradient = rows * ctx.layers[index - 1][1]
-        ctx.decoder.multiply_adds += sum(weights.numel() for weights, _ in ctx.layers) * len(sdf)
-        return varying_gradient, None, None
+        (gradient,) = ctx.saved_tensors
+        return gradient * grad, None, None
 
 
 def morton_order(points: torch.Tensor) -> torch.Tensor:
