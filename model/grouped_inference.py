@@ -17,9 +17,9 @@ rows of its activations and of the transposed weights (gathered as whole
 rows). A gradient with respect to the points goes back through each run's
 active units alone (:class:`_DifferentiableRun`), so the normals' backward
 pass costs less than its forward pass. It is computed in the run's forward
-pass, while the run's weights and activations are in the cache, so nothing
-per layer is kept for autograd's backward pass (a paper-size normal pass of
-2^17 points: 1.47x faster, 81 MB against 1053 MB; bench/HISTORY.md). A :class:`GroupedDecoder` evaluates
+pass, so nothing per layer is kept for autograd's backward pass (a
+paper-size normal pass of 2^17 points: 90 MB against 677 MB, the same
+gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder` evaluates
 the points in the order given; :class:`model.field.ShapeField` sorts them
 in Morton order first (:func:`morton_order`).
 """
@@ -137,8 +137,8 @@ class _DifferentiableRun(torch.autograd.Function):
     through the active units alone: autograd through the forward's ops would multiply every output row of
     each layer again, the zero gradients of its inactive units included (as many multiply-adds as the
     forward pass, against 0.52 of them on the paper-size DeepSDF's normals; bench/HISTORY.md). Each
-    point's SDF depends on its own inputs alone, so the forward pass computes every point's gradient while
-    the run's weights and activations are at hand, and the backward pass only scales it."""
+    point's SDF depends on its own inputs alone, so the forward pass computes every point's gradient, and
+    the backward pass only scales it: nothing per layer is kept in between."""
 
     @staticmethod
     def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
