@@ -303,8 +303,7 @@ def _stage_counts(marched, hit, evaluations: int) -> dict[str, int]:
 def _values_and_gradients(evaluator, points):
     """The SDF and its gradient at ``points``, from reverse-mode passes of at most ``NORMAL_BATCH`` points
     each: what a pass keeps for its backward step grows with its points (0.7 kB a point for a paper-size
-    DeepSDF through the torch evaluator, which computes the gradients in its forward pass; 5 kB before it
-    did), and a large render's hits would otherwise all be in one."""
+    DeepSDF through the torch evaluator), and a large render's hits would otherwise all be in one."""
     import mitsuba as mi
 
     count = dr.width(points)
