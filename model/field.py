@@ -48,8 +48,8 @@ class ShapeField:
         (its weights folded in) and without dropout, no parameter gradients, parameters in
         ``dtype`` (bf16 avoids autocast's per-call weight casts). Gradients with respect to
         the points still flow. ``grouped`` (fp32 on the CPU): its :meth:`in_chunks` evaluates
-        points in Morton order, each run of them through only the hidden units active somewhere
-        in it (:mod:`model.grouped_inference`): the same values up to rounding, fewer multiply-adds."""
+        points in Morton order, each run of them through only the hidden units that can be active
+        somewhere in it (:mod:`model.grouped_inference`): the same values up to rounding, fewer multiply-adds."""
         network = SDFNetwork(dataclasses.replace(self.spec, weight_norm=False, dropout=0.0))
         network.load_state_dict(_folded_state(self.model.network))
         model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False).to(dtype)

@@ -1,27 +1,34 @@
-"""Inference in runs of nearby points, each layer multiplying only the units active somewhere in the run.
+"""Inference in runs of nearby points, each layer multiplying only the units that can be active in the run.
 
 A point near a trained DeepSDF's surface activates about 40% of each hidden
 layer's units (their ReLU input above zero), and points close to one another
 activate mostly the same ones: over the points a paper-size DeepSDF (8 x 512)
 evaluates in a rendered frame, sorted in Morton order, the units active
 somewhere in a run of 512 consecutive points cost 0.56 of the dense matmuls
-(runs of 1024: 0.61, 4096: 0.70; bench/HISTORY.md). A unit inactive at every
-point of a run outputs zeros there, so the next layer's matmul leaves its
-column out. Which units are active is read from each layer's own output, so
-nothing is sampled in advance and nothing has to be checked: the values are
-the whole decoder's up to rounding (the same non-zero products, summed in
-another blocking), wherever the points are.
+(runs of 1024: 0.61, 4096: 0.70; bench/HISTORY.md). Two kinds of unit are
+left out of a run's matmuls, and neither changes a value beyond rounding:
+
+- *inputs*: a unit inactive at every point of the run outputs zeros there, so
+  the next layer's matmul leaves its column out. Which units are active is
+  read from each layer's own output, so nothing is sampled in advance;
+- *outputs*: before a hidden layer's matmul, an interval bound over the run
+  (each weight times the largest or smallest value its input takes in the
+  run, by the weight's sign, plus the bias) proves some of its units
+  inactive at every point of the run; their rows are left out of the matmul.
+  On the paper-size airplane's frames it proves about 80% of the units that
+  are inactive (bench/HISTORY.md). The bound rounds like the matmul: a unit
+  it leaves out is at most a rounding error above zero anywhere in the run.
 
 Activations run transposed, units x points, so a run's active units are
-rows of its activations and of the transposed weights (gathered as whole
-rows). A gradient with respect to the points goes back through each run's
-active units alone (:class:`_DifferentiableRun`), so the normals' backward
-pass costs less than its forward pass. It is computed in the run's forward
-pass, so nothing per layer is kept for autograd's backward pass (a
+rows of its activations. The runs of a call go through the network layer by
+layer, so one product gives every run's bound. A gradient with respect to the
+points goes back through each run's active units alone, so the normals'
+backward pass costs less than its forward pass. It is computed in the
+forward pass, so nothing per layer is kept for autograd's backward pass (a
 paper-size normal pass of 2^17 points: 90 MB against 677 MB, the same
-gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder` evaluates
-the points in the order given; :class:`model.field.ShapeField` sorts them
-in Morton order first (:func:`morton_order`).
+gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder`
+evaluates the points in the order given; :class:`model.field.ShapeField`
+sorts them in Morton order first (:func:`morton_order`).
 """
 
 from __future__ import annotations
@@ -48,83 +55,122 @@ class GroupedDecoder(nn.Module):
         # the matmuls' multiply-adds so far, forward and (where the points need a gradient) backward,
         # and the whole decoder's for the same points
         self.multiply_adds, self.dense_multiply_adds = 0, 0
-        self.weights = []  # per layer: the transposed columns reading the previous layer, those reading the input, bias (out, 1)
+        self.weights = []  # per layer: the weights reading the previous layer (out, previous), those reading the input, bias
+        self.previous_widths = []
         previous = 0
         for index, layer in enumerate(decoder.layers):
             weight = layer.weight.detach()
             reads_previous = 0 if index == 0 else previous
-            self.weights.append((weight[:, :reads_previous].t().contiguous(), weight[:, reads_previous:], layer.bias.detach()[:, None]))
+            self.weights.append((weight[:, :reads_previous].contiguous(), weight[:, reads_previous:], layer.bias.detach()))
+            self.previous_widths.append(reads_previous)
             previous = weight.shape[0]
+        self._joined = {}  # (layer, which input parts vary per point) -> its weights over what it reads, split by sign
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
-        """The input's parts (each (1, 1 or P, width)) -> sdf (1, P), as :class:`DeepSDFDecoder`, one run of
-        ``run_length`` consecutive points at a time; differentiable with respect to the parts given per point."""
+        """The input's parts (each (1, 1 or P, width)) -> sdf (1, P), as :class:`DeepSDFDecoder`, in runs of
+        ``run_length`` consecutive points; differentiable with respect to the parts given per point."""
         points = max(part.shape[-2] for part in inputs)
         if any(part.shape[0] != 1 for part in inputs):
             raise ValueError("grouped inference evaluates one shape at a time")
         if torch.is_grad_enabled() and any(part.requires_grad for part in inputs if part.shape[-2] < points):
             raise ValueError("grouped inference differentiates with respect to the points only, not the shape's code")
         varying = torch.cat([part[0].t() for part in inputs if part.shape[-2] == points])  # (features, P)
-        readers = {index: self._input_terms(index, inputs, points) for index in range(len(self.weights))
-                   if index == 0 or index in self.latent_in}
+        layers = [self._layer(index, inputs, points) for index in range(len(self.weights))]
         if torch.is_grad_enabled() and varying.requires_grad:
-            runs = [_DifferentiableRun.apply(run, self, readers) for run in varying.split(self.run_length, dim=1)]
+            return _DifferentiableRuns.apply(varying, self, layers)[None]
+        return self._runs(varying, layers)[0][None]
+
+    def _layer(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, ...]:
+        """Layer ``index``'s weights over what it reads per point (the previous layer's units, then the
+        input's parts given per point), their positive and negative parts, and its bias with the parts given
+        once per shape (a global code) multiplied in."""
+        previous_weight, input_weight, bias = self.weights[index]
+        if index > 0 and index not in self.latent_in:
+            key = (index,)
+            shared = []
         else:
-            runs = [self._run(run, readers)[0] for run in varying.split(self.run_length, dim=1)]
-        return torch.cat(runs)[None]
+            varies = tuple(part.shape[-2] == points for part in inputs)
+            key = (index, varies)
+            columns = input_weight.split([part.shape[-1] for part in inputs], dim=1)
+            shared = [part[0, 0] @ part_weight.t() for part, part_weight, per_point in zip(inputs, columns, varies) if not per_point]
+        if key not in self._joined:
+            weight = previous_weight
+            if len(key) > 1:
+                weight = torch.cat([weight, *(part_weight for part_weight, per_point in zip(columns, varies) if per_point)], dim=1)
+            self._joined[key] = (weight, weight.clamp(min=0), weight.clamp(max=0))
+        return (*self._joined[key], bias + sum(shared, torch.zeros_like(bias)))
 
-    def _input_terms(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Layer ``index``'s transposed weight rows for the input's parts given per point, and its bias (out, 1)
-        with the parts given once per shape (a global code) multiplied in."""
-        _, weight, bias = self.weights[index]
-        columns = weight.split([part.shape[-1] for part in inputs], dim=1)
-        shared = [part[0, 0] @ part_weight.t() for part, part_weight in zip(inputs, columns) if part.shape[-2] < points]
-        varying = torch.cat([part_weight for part, part_weight in zip(inputs, columns) if part.shape[-2] == points], dim=1)
-        return varying.t().contiguous(), bias + sum(shared, torch.zeros_like(bias[:, 0]))[:, None]
-
-    def _run(self, varying: torch.Tensor, readers: dict, gradient: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """SDF (n,) of one run (``varying``: its points' input parts, (features, n)) and, with ``gradient``,
-        each point's SDF gradient with respect to its input parts (features, n), else None."""
-        x, points, kept = None, varying.shape[1], []
-        multiply_adds = dense_multiply_adds = 0  # added to the module's counters once per run (its setattr is slow)
-        for index, (previous_weight, _, bias) in enumerate(self.weights):
-            rows, weight_rows = ([x], [previous_weight.index_select(0, active)]) if index > 0 else ([], [])
-            if index in readers:
-                input_weight, bias = readers[index]
-                rows.append(varying)
-                weight_rows.append(input_weight)
-            weight_rows = weight_rows[0] if len(weight_rows) == 1 else torch.cat(weight_rows)
-            dense_rows = len(previous_weight) + (len(input_weight) if index in readers else 0)
-            multiply_adds += weight_rows.numel() * points
-            dense_multiply_adds += (2 if gradient else 1) * dense_rows * weight_rows.shape[1] * points
-            z = torch.addmm(bias, weight_rows.t(), rows[0] if len(rows) == 1 else torch.cat(rows))
-            if index == len(self.weights) - 1:
-                sdf = torch.tanh(z[0])
-                if gradient:
-                    kept.append((weight_rows, None))
-                    multiply_adds += sum(weights.numel() for weights, _ in kept) * points
+    def _runs(self, varying: torch.Tensor, layers: list, gradient: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """SDF (P,) of the points (``varying``: their input parts, (features, P)) and, with ``gradient``,
+        each point's SDF gradient with respect to its input parts (features, P), else None."""
+        runs = list(varying.split(self.run_length, dim=1)) if varying.shape[1] else []
+        activations, active = [None] * len(runs), [None] * len(runs)
+        extremes = [None] * len(runs)  # per run: each active unit's largest and smallest output in the run
+        kept = [[] for _ in runs]  # per run and layer: the weights joining its input rows to its active outputs, and those outputs
+        # added to the module's counters once per call (its setattr is slow)
+        multiply_adds, dense_multiply_adds, points = 0, 0, varying.shape[1]
+        last = len(layers) - 1
+        for index, (weight, positive, negative, bias) in enumerate(layers):
+            reads = [self._reads(index, *state) for state in zip(runs, activations, active, extremes)]
+            dense_multiply_adds += (2 if gradient else 1) * weight.numel() * points
+            if index == last:
+                sdf, gradients = [], []
+                for (rows, columns, _), run_kept in zip(reads, kept):
+                    block = weight.index_select(1, columns)
+                    sdf.append(torch.tanh(torch.addmm(bias[:, None], block, rows)[0]))
+                    multiply_adds += block.numel() * rows.shape[1]
+                    if gradient:
+                        run_kept.append((block.t(), None))
+                        multiply_adds += sum(weights.numel() for weights, _ in run_kept) * rows.shape[1]
+                        gradients.append(self._point_gradient(sdf[-1], run_kept, len(varying)))
                 self.multiply_adds += multiply_adds
                 self.dense_multiply_adds += dense_multiply_adds
-                return sdf, self._point_gradient(sdf, kept, set(readers), len(varying)) if gradient else None
-            z = torch.relu_(z)
-            # the units active (or NaN) at some point of the run: ReLU outputs are >= 0, so a row's sum is
-            # non-zero exactly there (NaN included), and it is 15x faster than any() here
-            active = z.sum(dim=1).nonzero()[:, 0]
-            x = z.index_select(0, active)
-            if gradient:
-                kept.append((weight_rows.index_select(1, active), x))
+                sdf = torch.cat(sdf) if sdf else varying.new_zeros(0)
+                return sdf, (torch.cat(gradients, dim=1) if gradients else torch.zeros_like(varying)) if gradient else None
+            if index > 0:  # the first layer reads only the point's few input features: its matmul is cheap
+                upper = _upper_bounds(positive, negative, bias, reads)
+                multiply_adds += 2 * positive.numel() * len(reads)
+            for run, (rows, columns, _) in enumerate(reads):
+                if index > 0:
+                    # the units whose bound is not below zero (or NaN), and their weights for the rows read
+                    alive = (~(upper[:, run] <= 0)).nonzero()[:, 0]
+                    block = torch.gather(weight.index_select(0, alive), 1, columns.expand(len(alive), len(columns)))
+                    z = torch.addmm(bias.index_select(0, alive)[:, None], block, rows)
+                else:
+                    alive, block = None, weight
+                    z = torch.addmm(bias[:, None], block, rows)
+                multiply_adds += block.numel() * rows.shape[1]
+                largest = z.amax(dim=1)
+                local = (~(largest <= 0)).nonzero()[:, 0]  # the units active (or NaN) at some point of the run
+                activations[run] = z.index_select(0, local).relu_()
+                active[run] = local if alive is None else alive.index_select(0, local)
+                if index + 1 < last:  # the next layer's bound reads them
+                    extremes[run] = (largest.index_select(0, local), activations[run].amin(dim=1))
+                if gradient:
+                    kept[run].append((block.index_select(0, local).t(), activations[run]))
 
-    @staticmethod
-    def _point_gradient(sdf: torch.Tensor, kept: list, reads_input: set, features: int) -> torch.Tensor:
+    def _reads(self, index: int, run: torch.Tensor, x: torch.Tensor | None, units: torch.Tensor | None, extremes):
+        """What layer ``index`` reads in a run (rows, columns, their largest and smallest values): the
+        previous layer's active units ``x`` at the columns ``units``, with their ``extremes``, then (the
+        layers that read the input) the run's input parts ``run``."""
+        if index == 0:
+            return run, torch.arange(len(run)), None
+        if index not in self.latent_in:
+            return x, units, extremes
+        columns = torch.cat([units, self.previous_widths[index] + torch.arange(len(run))])
+        if extremes is not None:
+            extremes = (torch.cat([extremes[0], run.amax(dim=1)]), torch.cat([extremes[1], run.amin(dim=1)]))
+        return torch.cat([x, run]), columns, extremes
+
+    def _point_gradient(self, sdf: torch.Tensor, kept: list, features: int) -> torch.Tensor:
         """Each point's SDF gradient with respect to its input parts (features, n), back through the run's
         active units alone: ``kept`` holds per layer the weights joining its input rows to its active outputs
-        (inputs, active) and those outputs (active, n), the last layer's its weights and None; ``reads_input``: the
-        layers that read the input's parts."""
+        (inputs, active) and those outputs (active, n), the last layer's its weights and None."""
         gradient = (1 - sdf * sdf)[None]  # with respect to the last layer's outputs, (1, n)
         varying_gradient = 0
         for index in reversed(range(len(kept))):
             rows = kept[index][0] @ gradient  # with respect to the layer's input rows: the previous layer's active units, then the varying parts
-            if index in reads_input:
+            if index == 0 or index in self.latent_in:
                 varying_gradient = varying_gradient + rows[-features:]
                 rows = rows[:-features]
             if index > 0:
@@ -132,17 +178,28 @@ class GroupedDecoder(nn.Module):
         return varying_gradient
 
 
-class _DifferentiableRun(torch.autograd.Function):
-    """One run of :class:`GroupedDecoder` whose gradient with respect to its points' input parts goes back
-    through the active units alone: autograd through the forward's ops would multiply every output row of
-    each layer again, the zero gradients of its inactive units included (as many multiply-adds as the
-    forward pass, against 0.52 of them on the paper-size DeepSDF's normals; bench/HISTORY.md). Each
-    point's SDF depends on its own inputs alone, so the forward pass computes every point's gradient, and
-    the backward pass only scales it: nothing per layer is kept in between."""
+def _upper_bounds(positive: torch.Tensor, negative: torch.Tensor, bias: torch.Tensor, reads: list) -> torch.Tensor:
+    """Per run, an upper bound of each unit's ReLU input over the run's points (units, runs): with each
+    input between its smallest and largest value in the run, the positive weights times the largest
+    plus the negative weights times the smallest, plus the bias. NaN where an input is NaN."""
+    extremes = bias.new_zeros(2, len(reads), positive.shape[1])  # per run, each column's largest and smallest value (0: unread)
+    for run, (_, columns, (largest, smallest)) in enumerate(reads):
+        extremes[0, run].index_copy_(0, columns, largest)
+        extremes[1, run].index_copy_(0, columns, smallest)
+    return torch.addmm(bias[:, None], positive, extremes[0].t()).addmm_(negative, extremes[1].t())
+
+
+class _DifferentiableRuns(torch.autograd.Function):
+    """A call's runs of :class:`GroupedDecoder` whose gradient with respect to the points' input parts goes
+    back through each run's active units alone: autograd through the forward's ops would multiply every
+    output row of each layer again, the zero gradients of its inactive units included (as many
+    multiply-adds as the forward pass, against 0.52 of them on the paper-size DeepSDF's normals;
+    bench/HISTORY.md). Each point's SDF depends on its own inputs alone, so the forward pass computes
+    every point's gradient, and the backward pass only scales it: nothing per layer is kept in between."""
 
     @staticmethod
-    def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, readers: dict) -> torch.Tensor:
-        sdf, gradient = decoder._run(varying, readers, gradient=True)
+    def forward(ctx, varying: torch.Tensor, decoder: GroupedDecoder, layers: list) -> torch.Tensor:
+        sdf, gradient = decoder._runs(varying, layers, gradient=True)
         ctx.save_for_backward(gradient)
         return sdf
 

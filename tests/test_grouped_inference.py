@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from model.field import ShapeField
+from model import grouped_inference
 from model.grouped_inference import GroupedDecoder, morton_order
 from tests.test_model_networks import VARIANTS, build
 
@@ -54,6 +55,42 @@ def test_the_backward_pass_multiplies_only_the_active_units():
     batch = points.clone().requires_grad_(True)
     grouped.in_chunks(batch, 4096).sum().backward()
     assert decoder.multiply_adds - forward < 0.75 * forward
+
+
+def test_the_interval_bound_is_never_below_a_units_largest_input():
+    """Over a run's points, no unit's ReLU input exceeds its bound (the bound is sound), and the bound proves
+    some units inactive (so it is not vacuous)."""
+    generator = torch.Generator().manual_seed(8)
+    weight = torch.randn(64, 50, generator=generator)
+    bias = torch.randn(64, generator=generator) - 4
+    columns = torch.randperm(50, generator=generator)[:40].sort().values
+    # nearby points: each input varies a little around its own value; input parts (coordinates) may be negative
+    rows = torch.rand(40, 1, generator=generator) + 0.05 * torch.rand(40, 300, generator=generator)
+    rows[-3:] -= 0.5
+    reads = [(rows, columns, (rows.amax(dim=1), rows.amin(dim=1)))]
+    upper = grouped_inference._upper_bounds(weight.clamp(min=0), weight.clamp(max=0), bias, reads)[:, 0]
+    largest = (weight[:, columns] @ rows + bias[:, None]).amax(dim=1)
+    assert bool((largest <= upper + 1e-5).all())
+    assert 0 < int((upper <= 0).sum()) < 64
+
+
+def test_units_the_bound_proves_inactive_are_left_out_of_the_matmuls(monkeypatch):
+    """With the bound, a layer multiplies fewer output rows than without it, and the values do not change."""
+    grouped, whole = grouped_and_whole("deepsdf", hidden=(256,) * 4)
+    decoder = grouped.model.network.decoder
+    decoder.run_length = 64
+    points = 0.05 * in_ball(4096, seed=9) + torch.tensor([0.3, -0.2, 0.1])  # runs of close points, as near a surface
+    costs, values = [], []
+    for bound in (grouped_inference._upper_bounds, lambda positive, negative, bias, reads: bias.new_full((len(bias), len(reads)), float("inf"))):
+        monkeypatch.setattr(grouped_inference, "_upper_bounds", bound)
+        decoder.multiply_adds = 0
+        with torch.no_grad():
+            values.append(grouped.in_chunks(points, 4096))
+        costs.append(decoder.multiply_adds)
+    assert costs[0] < 0.9 * costs[1]
+    assert torch.equal(values[0], values[1])
+    with torch.no_grad():
+        assert torch.allclose(values[0], whole(points), atol=1e-6)
 
 
 def test_a_shape_code_that_needs_a_gradient_is_refused():
