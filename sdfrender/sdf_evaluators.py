@@ -11,7 +11,7 @@ hits and computes normals with ``precise=True``.
 - ``torch``: the trained torch module itself, called from Dr.Jit's wavefront
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
   Its fp32 field evaluates each call's points in Morton order, each run of
-  them through only the hidden units active somewhere in it
+  them through only the hidden units that can be active somewhere in it
   (:mod:`model.grouped_inference`; the same values up to rounding).
 - ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX where the CPU has it),
   with fp32 refinement and normals; it measures its largest bf16 error near
