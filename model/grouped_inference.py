@@ -15,8 +15,11 @@ left out of a run's matmuls, and neither changes a value beyond rounding:
   (each weight times the largest or smallest value its input takes in the
   run, by the weight's sign, plus the bias) proves some of its units
   inactive at every point of the run; their rows are left out of the matmul.
-  On the paper-size airplane's frames it proves about 80% of the units that
-  are inactive (bench/HISTORY.md). The bound rounds like the matmul: a unit
+  In compact runs of the paper-size airplane's turntable it proves 75% of
+  the units that are inactive (the shipped model: 84%): a turntable frame
+  takes 0.73 of the multiply-adds and is 1.11-1.12x faster
+  (bench/HISTORY.md). Spread-out runs, such as most of a single frame's,
+  skip it (``MAX_FIRST_ACTIVE``). The bound rounds like the matmul: a unit
   it leaves out is at most a rounding error above zero anywhere in the run.
 
 Activations run transposed, units x points, so a run's active units are
@@ -42,6 +45,11 @@ RUN_MULTIPLY_ADDS = 2**27  # points per run: about this many multiply-adds in a 
 # (512 points at width 512, 2048 at 256): shorter runs leave out more units, but each costs about ten
 # small calls per layer (bench/HISTORY.md)
 MORTON_BITS = 10  # bits per axis of the Morton code that orders points over [-1, 1]^3
+# Where the bound does not pay, a run skips it: its small calls cost about a sixth of a run's matmul
+MIN_BOUNDED_POINTS = 256  # runs of fewer points (the last rays still marching) ...
+MAX_FIRST_ACTIVE = 0.6  # ... and runs with more of the first layer's units active somewhere: they are spread out,
+# and on both trained DeepSDFs measured the bound proved under 13% of the later layers' units inactive there,
+# against 30-48% in compact runs (bench/HISTORY.md)
 
 
 class GroupedDecoder(nn.Module):
@@ -82,7 +90,7 @@ class GroupedDecoder(nn.Module):
 
     def _layer(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, ...]:
         """Layer ``index``'s weights over what it reads per point (the previous layer's units, then the
-        input's parts given per point), their positive and negative parts, and its bias with the parts given
+        input's parts given per point), transposed too, their positive and negative parts, and its bias with the parts given
         once per shape (a global code) multiplied in."""
         previous_weight, input_weight, bias = self.weights[index]
         if index > 0 and index not in self.latent_in:
@@ -97,7 +105,7 @@ class GroupedDecoder(nn.Module):
             weight = previous_weight
             if len(key) > 1:
                 weight = torch.cat([weight, *(part_weight for part_weight, per_point in zip(columns, varies) if per_point)], dim=1)
-            self._joined[key] = (weight, weight.clamp(min=0), weight.clamp(max=0))
+            self._joined[key] = (weight, weight.t().contiguous(), weight.clamp(min=0), weight.clamp(max=0))
         return (*self._joined[key], bias + sum(shared, torch.zeros_like(bias)))
 
     def _runs(self, varying: torch.Tensor, layers: list, gradient: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -110,7 +118,8 @@ class GroupedDecoder(nn.Module):
         # added to the module's counters once per call (its setattr is slow)
         multiply_adds, dense_multiply_adds, points = 0, 0, varying.shape[1]
         last = len(layers) - 1
-        for index, (weight, positive, negative, bias) in enumerate(layers):
+        bounded = [run.shape[1] >= MIN_BOUNDED_POINTS for run in runs]
+        for index, (weight, transposed, positive, negative, bias) in enumerate(layers):
             reads = [self._reads(index, *state) for state in zip(runs, activations, active, extremes)]
             dense_multiply_adds += (2 if gradient else 1) * weight.numel() * points
             if index == last:
@@ -127,24 +136,30 @@ class GroupedDecoder(nn.Module):
                 self.dense_multiply_adds += dense_multiply_adds
                 sdf = torch.cat(sdf) if sdf else varying.new_zeros(0)
                 return sdf, (torch.cat(gradients, dim=1) if gradients else torch.zeros_like(varying)) if gradient else None
-            if index > 0:  # the first layer reads only the point's few input features: its matmul is cheap
-                upper = _upper_bounds(positive, negative, bias, reads)
-                multiply_adds += 2 * positive.numel() * len(reads)
+            # the first layer reads only the point's few input features: its matmul is cheap
+            bounds = [run for run in range(len(runs)) if bounded[run] and index > 0]
+            if bounds:
+                upper = _upper_bounds(positive, negative, bias, [reads[run] for run in bounds])
+                multiply_adds += 2 * positive.numel() * len(bounds)
+                column_of = {run: column for column, run in enumerate(bounds)}
             for run, (rows, columns, _) in enumerate(reads):
-                if index > 0:
+                if index > 0 and bounded[run]:
                     # the units whose bound is not below zero (or NaN), and their weights for the rows read
-                    alive = (~(upper[:, run] <= 0)).nonzero()[:, 0]
+                    alive = (~(upper[:, column_of[run]] <= 0)).nonzero()[:, 0]
                     block = torch.gather(weight.index_select(0, alive), 1, columns.expand(len(alive), len(columns)))
                     z = torch.addmm(bias.index_select(0, alive)[:, None], block, rows)
                 else:
-                    alive, block = None, weight
+                    alive = None
+                    block = weight if index == 0 else transposed.index_select(0, columns).t()
                     z = torch.addmm(bias[:, None], block, rows)
                 multiply_adds += block.numel() * rows.shape[1]
                 largest = z.amax(dim=1)
                 local = (~(largest <= 0)).nonzero()[:, 0]  # the units active (or NaN) at some point of the run
                 activations[run] = z.index_select(0, local).relu_()
                 active[run] = local if alive is None else alive.index_select(0, local)
-                if index + 1 < last:  # the next layer's bound reads them
+                if index == 0:  # a run spread out in space activates many first-layer units
+                    bounded[run] &= len(local) <= MAX_FIRST_ACTIVE * len(bias)
+                if index + 1 < last and bounded[run]:  # the next layer's bound reads them
                     extremes[run] = (largest.index_select(0, local), activations[run].amin(dim=1))
                 if gradient:
                     kept[run].append((block.index_select(0, local).t(), activations[run]))

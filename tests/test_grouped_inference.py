@@ -21,9 +21,13 @@ def in_ball(count: int, seed: int) -> torch.Tensor:
     return torch.rand(count, 3, generator=generator) * 2 - 1
 
 
+@pytest.mark.parametrize("bound_from", [0, 10**9], ids=["bounded", "unbounded"])
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant):
-    """For every variant, over runs that each leave units out: the SDF and its gradient up to rounding."""
+def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant, bound_from, monkeypatch):
+    """For every variant, over runs that each leave units out, with and without the interval bound on
+    their outputs: the SDF and its gradient up to rounding."""
+    monkeypatch.setattr(grouped_inference, "MIN_BOUNDED_POINTS", bound_from)
+    monkeypatch.setattr(grouped_inference, "MAX_FIRST_ACTIVE", 1.0)  # however spread out the runs are
     grouped, whole = grouped_and_whole(variant)
     decoder = grouped.model.network.decoder
     assert isinstance(decoder, GroupedDecoder)
@@ -78,7 +82,7 @@ def test_units_the_bound_proves_inactive_are_left_out_of_the_matmuls(monkeypatch
     """With the bound, a layer multiplies fewer output rows than without it, and the values do not change."""
     grouped, whole = grouped_and_whole("deepsdf", hidden=(256,) * 4)
     decoder = grouped.model.network.decoder
-    decoder.run_length = 64
+    decoder.run_length = grouped_inference.MIN_BOUNDED_POINTS
     points = 0.05 * in_ball(4096, seed=9) + torch.tensor([0.3, -0.2, 0.1])  # runs of close points, as near a surface
     costs, values = [], []
     for bound in (grouped_inference._upper_bounds, lambda positive, negative, bias, reads: bias.new_full((len(bias), len(reads)), float("inf"))):
@@ -91,6 +95,21 @@ def test_units_the_bound_proves_inactive_are_left_out_of_the_matmuls(monkeypatch
     assert torch.equal(values[0], values[1])
     with torch.no_grad():
         assert torch.allclose(values[0], whole(points), atol=1e-6)
+
+
+def test_spread_out_runs_skip_the_bound(monkeypatch):
+    """Runs whose points lie far apart activate most first-layer units and skip the bound, which would prove
+    little there; compact runs take it."""
+    grouped, _ = grouped_and_whole("deepsdf", hidden=(256,) * 4)
+    grouped.model.network.decoder.run_length = grouped_inference.MIN_BOUNDED_POINTS
+    calls = []
+    bound = grouped_inference._upper_bounds
+    monkeypatch.setattr(grouped_inference, "_upper_bounds", lambda *arguments: calls.append(1) or bound(*arguments))
+    with torch.no_grad():
+        grouped(in_ball(1024, seed=10))  # as given: each run spread over the cube
+        assert not calls
+        grouped.in_chunks(0.05 * in_ball(1024, seed=10), 1024)
+        assert calls
 
 
 def test_a_shape_code_that_needs_a_gradient_is_refused():
