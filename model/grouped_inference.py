@@ -72,7 +72,7 @@ class GroupedDecoder(nn.Module):
             self.weights.append((weight[:, :reads_previous].contiguous(), weight[:, reads_previous:], layer.bias.detach()))
             self.previous_widths.append(reads_previous)
             previous = weight.shape[0]
-        self._joined = {}  # (layer, which input parts vary per point) -> its weights over what it reads, split by sign
+        self._joined = {}  # (layer, which input parts vary per point) -> its weights over what it reads (:meth:`_layer`)
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
         """The input's parts (each (1, 1 or P, width)) -> sdf (1, P), as :class:`DeepSDFDecoder`, in runs of
@@ -90,8 +90,8 @@ class GroupedDecoder(nn.Module):
 
     def _layer(self, index: int, inputs: list[torch.Tensor], points: int) -> tuple[torch.Tensor, ...]:
         """Layer ``index``'s weights over what it reads per point (the previous layer's units, then the
-        input's parts given per point), transposed too, their positive and negative parts, and its bias with the parts given
-        once per shape (a global code) multiplied in."""
+        input's parts given per point), also transposed, their positive and negative parts (for the bound),
+        and its bias with the parts given once per shape (a global code) multiplied in."""
         previous_weight, input_weight, bias = self.weights[index]
         if index > 0 and index not in self.latent_in:
             key = (index,)
