@@ -45,7 +45,7 @@ RUN_MULTIPLY_ADDS = 2**27  # points per run: about this many multiply-adds in a 
 # (512 points at width 512, 2048 at 256): shorter runs leave out more units, but each costs about ten
 # small calls per layer (bench/HISTORY.md)
 MORTON_BITS = 10  # bits per axis of the Morton code that orders points over [-1, 1]^3
-# Where the bound does not pay, a run skips it: its small calls cost about a sixth of a run's matmul
+# Where the bound does not pay, a run skips it: its small calls cost more than it saves there
 MIN_BOUNDED_POINTS = 256  # runs of fewer points (the last rays still marching) ...
 MAX_FIRST_ACTIVE = 0.6  # ... and runs with more of the first layer's units active somewhere: they are spread out,
 # and on both trained DeepSDFs measured the bound proved under 13% of the later layers' units inactive there,
@@ -64,13 +64,11 @@ class GroupedDecoder(nn.Module):
         # and the whole decoder's for the same points
         self.multiply_adds, self.dense_multiply_adds = 0, 0
         self.weights = []  # per layer: the weights reading the previous layer (out, previous), those reading the input, bias
-        self.previous_widths = []
         previous = 0
         for index, layer in enumerate(decoder.layers):
             weight = layer.weight.detach()
             reads_previous = 0 if index == 0 else previous
             self.weights.append((weight[:, :reads_previous].contiguous(), weight[:, reads_previous:], layer.bias.detach()))
-            self.previous_widths.append(reads_previous)
             previous = weight.shape[0]
         self._joined = {}  # (layer, which input parts vary per point) -> its weights over what it reads (:meth:`_layer`)
 
@@ -106,7 +104,7 @@ class GroupedDecoder(nn.Module):
             if len(key) > 1:
                 weight = torch.cat([weight, *(part_weight for part_weight, per_point in zip(columns, varies) if per_point)], dim=1)
             self._joined[key] = (weight, weight.t().contiguous(), weight.clamp(min=0), weight.clamp(max=0))
-        return (*self._joined[key], bias + sum(shared, torch.zeros_like(bias)))
+        return (*self._joined[key], bias + sum(shared) if shared else bias)
 
     def _runs(self, varying: torch.Tensor, layers: list, gradient: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """SDF (P,) of the points (``varying``: their input parts, (features, P)) and, with ``gradient``,
@@ -172,7 +170,7 @@ class GroupedDecoder(nn.Module):
             return run, torch.arange(len(run)), None
         if index not in self.latent_in:
             return x, units, extremes
-        columns = torch.cat([units, self.previous_widths[index] + torch.arange(len(run))])
+        columns = torch.cat([units, self.weights[index][0].shape[1] + torch.arange(len(run))])
         if extremes is not None:
             extremes = (torch.cat([extremes[0], run.amax(dim=1)]), torch.cat([extremes[1], run.amin(dim=1)]))
         return torch.cat([x, run]), columns, extremes
