@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .array_files import ArrayFileError, read_npz
+
 
 class SampleError(ValueError):
     """Training samples that cannot be used, with a one-line reason."""
@@ -30,16 +32,10 @@ class ShapeSamples:
         if not files:
             raise SampleError("no training shapes: the split lists none, or none was prepared")
         positive, negative = [], []
-        for shape_id, path in zip(shape_ids, files):
-            try:
-                with np.load(path) as data:
-                    pos, neg = data["pos"], data["neg"]
-            except (OSError, KeyError, ValueError) as error:
-                raise SampleError(f"{path}: not a samples file with 'pos' and 'neg' ({error})") from None
-            if len(pos) == 0 or len(neg) == 0 or pos.ndim != 2 or pos.shape[1] != 4:
-                raise SampleError(f"{path}: needs non-empty N x 4 'pos' and 'neg' arrays for {shape_id}")
-            positive.append(torch.from_numpy(np.ascontiguousarray(pos, dtype=np.float32)))
-            negative.append(torch.from_numpy(np.ascontiguousarray(neg, dtype=np.float32)))
+        for path in files:
+            pos, neg = read_samples(path)
+            positive.append(torch.from_numpy(pos))
+            negative.append(torch.from_numpy(neg))
         return cls(list(shape_ids), positive, negative)
 
     def __len__(self) -> int:
@@ -57,6 +53,25 @@ class ShapeSamples:
                 neg[torch.randint(len(neg), (half,), generator=generator)],
             ]))
         return torch.stack(rows)
+
+
+def read_samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A samples file's ``pos`` and ``neg`` rows ``[x, y, z, sdf]`` as float32; a :class:`SampleError`
+    naming the file for anything else (corrupt, truncated, wrong keys, wrong shapes, NaN)."""
+    try:
+        arrays = read_npz(path, ("pos", "neg"))
+    except ArrayFileError as error:
+        raise SampleError(f"{error}; a samples file holds 'pos' and 'neg' (prepare it again)") from None
+    rows = []
+    for name in ("pos", "neg"):
+        array = arrays[name]
+        if array.ndim != 2 or array.shape[1] != 4 or len(array) == 0 or not np.issubdtype(array.dtype, np.number):
+            raise SampleError(f"{path}: '{name}' must be a non-empty N x 4 array of numbers, it is {array.dtype} {array.shape}")
+        array = np.ascontiguousarray(array, dtype=np.float32)
+        if not np.isfinite(array).all():
+            raise SampleError(f"{path}: '{name}' holds NaN or infinite values")
+        rows.append(array)
+    return rows[0], rows[1]
 
 
 def epoch_order(count: int, epoch: int, seed: int) -> list[int]:

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 ATTENTION_FORMS = ("none", "self", "cross_coords", "cross_latent", "single_token")
+MAX_WIDTH, MAX_LAYERS = 8192, 64  # far beyond the paper's networks; guards against a typo's out-of-memory crash
+MAX_FREQUENCIES = 30  # 2^30 pi: beyond, float32 coordinates carry no phase at all
 
 
 class SpecError(ValueError):
@@ -38,14 +41,20 @@ class NetworkSpec:
     local_hidden: int = 64
 
     def validate(self) -> None:
-        _require(self.latent_size > 0, "network.latent_size", "a positive integer")
-        _require(len(self.hidden) > 0 and all(h > 0 for h in self.hidden), "network.hidden", "a list of positive widths")
+        _require(0 < self.latent_size <= MAX_WIDTH, "network.latent_size", f"a positive integer up to {MAX_WIDTH}")
+        _require(0 < len(self.hidden) <= MAX_LAYERS and all(0 < h <= MAX_WIDTH for h in self.hidden), "network.hidden",
+                 f"a list of 1 to {MAX_LAYERS} widths, each in 1..{MAX_WIDTH}")
         _require(all(0 < i < len(self.hidden) for i in self.latent_in), "network.latent_in", f"layer indices in 1..{len(self.hidden) - 1}")
         _require(0 <= self.dropout < 1, "network.dropout", "a probability in [0, 1)")
-        _require(self.positional_frequencies >= 0, "network.positional_frequencies", "0 (off) or a positive count")
+        _require(0 <= self.positional_frequencies <= MAX_FREQUENCIES, "network.positional_frequencies",
+                 f"0 (off) or a count up to {MAX_FREQUENCIES}")
         _require(self.attention in ATTENTION_FORMS, "network.attention", "one of " + ", ".join(ATTENTION_FORMS))
+        _require(self.attention_tokens > 0, "network.attention_tokens", "a positive integer")
+        _require(0 < self.attention_width <= MAX_WIDTH, "network.attention_width", f"a positive integer up to {MAX_WIDTH}")
+        _require(self.attention_heads > 0, "network.attention_heads", "a positive integer")
+        _require(0 < self.local_hidden <= MAX_WIDTH, "network.local_hidden", f"a positive integer up to {MAX_WIDTH}")
         if self.attention != "none":
-            _require(self.attention_tokens > 0 and self.latent_size % self.attention_tokens == 0,
+            _require(self.latent_size % self.attention_tokens == 0,
                      "network.attention_tokens", f"a divisor of latent_size ({self.latent_size})")
             _require(self.attention_width % self.attention_heads == 0, "network.attention_heads", "a divisor of attention_width")
 
@@ -73,9 +82,14 @@ class TrainingSpec:
         for name in ("epochs", "scenes_per_batch", "samples_per_scene", "lr_step_epochs", "checkpoint_every"):
             _require(getattr(self, name) > 0, f"training.{name}", "a positive integer")
         _require(self.samples_per_scene % 2 == 0, "training.samples_per_scene", "an even number (half positive, half negative)")
-        for name in ("clamp_distance", "network_lr", "codes_lr", "lr_step_factor", "code_max_norm"):
+        for name in ("clamp_distance", "network_lr", "codes_lr", "code_max_norm"):
             _require(getattr(self, name) > 0, f"training.{name}", "a positive number")
+        _require(0 < self.lr_step_factor <= 1, "training.lr_step_factor", "a number in (0, 1] (each step multiplies the rates by it)")
         _require(self.code_regularization >= 0, "training.code_regularization", "a non-negative number")
+        _require(self.code_init_std >= 0, "training.code_init_std", "0 (DeepSDF's 1 / sqrt(latent_size)) or a positive number")
+        _require(self.code_regularization_ramp_epochs >= 0, "training.code_regularization_ramp_epochs",
+                 "0 (no ramp) or a positive number of epochs")
+        _require(self.seed >= 0, "training.seed", "a non-negative integer")
 
 
 @dataclass(frozen=True)
@@ -112,8 +126,10 @@ def load_spec(path: Path | str) -> ExperimentSpec:
         document = json.loads(path.read_text())
     except FileNotFoundError:
         raise SpecError(f"{path}: no such spec file") from None
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise SpecError(f"{path}: not valid JSON ({error})") from None
+    except OSError as error:
+        raise SpecError(f"{path}: cannot read the spec ({error.strerror or error})") from None
     return spec_from_dict(document, str(path))
 
 
@@ -141,8 +157,8 @@ def _convert(value, kind, where: str):
         return value
     if kind is int and (not isinstance(value, int) or isinstance(value, bool)):
         raise SpecError(f"{where}: expected an integer, got {value!r}")
-    if kind is float and (not isinstance(value, (int, float)) or isinstance(value, bool)):
-        raise SpecError(f"{where}: expected a number, got {value!r}")
+    if kind is float and (not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)):
+        raise SpecError(f"{where}: expected a finite number, got {value!r}")
     if kind is str and not isinstance(value, str):
         raise SpecError(f"{where}: expected a string, got {value!r}")
     return float(value) if kind is float else value

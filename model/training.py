@@ -23,8 +23,8 @@ import torch
 import torch.distributed as dist
 
 from .checkpoint import (
-    CheckpointError, check_same_network, checkpoint_path, log_path, read_checkpoint, save_checkpoint, spec_path,
-    write_spec,
+    CheckpointError, check_same_network, checkpoint_path, log_path, read_checkpoint, read_training_log, save_checkpoint,
+    spec_path, write_spec,
 )
 from .field import bf16_units
 from .network import AutoDecoder
@@ -197,12 +197,16 @@ def _accumulate_gradients(wrapped, batch, index, extra_loss, share, training, pr
 
 def _restore(experiment, spec, samples, model, optimizer, resume) -> tuple[int, float]:
     """The epoch to start from and the loss of the checkpoint restored (nan for a fresh run)."""
-    has_checkpoint = checkpoint_path(experiment).is_file()
-    if not resume:
-        if has_checkpoint:
-            raise CheckpointError(f"{experiment} already holds a trained checkpoint; pass --resume to continue it or use another --out")
+    if not checkpoint_path(experiment).is_file():
+        if resume:
+            read_checkpoint(experiment)  # says there is none to resume
         return 0, float("nan")
-    state = read_checkpoint(experiment)
+    try:
+        state = read_checkpoint(experiment)
+    except CheckpointError as error:  # neither resumable nor to be silently replaced
+        raise CheckpointError(f"{error}; delete it to train from scratch, or use another --out") from None
+    if not resume:
+        raise CheckpointError(f"{experiment} already holds a trained checkpoint; pass --resume to continue it or use another --out")
     check_same_network(state, spec, checkpoint_path(experiment))
     if state["spec"]["training"] != spec.to_dict()["training"]:
         raise CheckpointError(f"{spec_path(experiment)}: the training settings differ from the checkpoint's; resume with the saved spec")
@@ -229,9 +233,9 @@ class _Logger:
             return
         path = log_path(experiment)
         path.parent.mkdir(parents=True, exist_ok=True)
-        kept = [line for line in path.read_text().splitlines() if json.loads(line)["epoch"] <= start_epoch] if path.exists() else []
+        kept = [record for record in read_training_log(experiment) if record["epoch"] <= start_epoch]
         self.lines = open(path, "w")
-        self.lines.write("".join(line + "\n" for line in kept))  # drop epochs after the resumed checkpoint
+        self.lines.write("".join(json.dumps(record) + "\n" for record in kept))  # drop epochs after the resumed checkpoint
         try:
             from torch.utils.tensorboard import SummaryWriter
 

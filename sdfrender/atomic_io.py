@@ -2,13 +2,16 @@
 
 Everything is written to ``<name>.tmp-<pid><suffix>`` beside the target and
 renamed over it; leftovers of interrupted runs are found by
-:func:`stale_temporaries`.
+:func:`stale_temporaries`, which recognizes only names of that form, inside
+the folders sdfrender writes, so a user's own ``notes.tmp-final.tex`` is
+never taken for one.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Iterator
@@ -16,6 +19,8 @@ from typing import IO, Iterator
 import numpy as np
 
 TEMP_MARK = ".tmp-"
+# <stem>.tmp-<pid><suffix> (temporary_path) and <name>.tmp-<pid> (model.checkpoint.atomic_write)
+TEMPORARY_NAME = re.compile(re.escape(TEMP_MARK) + r"[0-9]+(\.[A-Za-z0-9]+)?$")
 
 
 def temporary_path(path: Path) -> Path:
@@ -58,6 +63,16 @@ def write_ply(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> None
         handle.write(data)
 
 
-def stale_temporaries(folder: Path) -> list[Path]:
-    """Temporaries left behind by interrupted writes below ``folder``."""
-    return [path for path in folder.rglob(f"*{TEMP_MARK}*") if path.is_file()]
+def is_temporary(path: Path) -> bool:
+    """Whether ``path`` is named as sdfrender names its temporaries."""
+    return TEMPORARY_NAME.search(Path(path).name) is not None
+
+
+def stale_temporaries(root: Path, subfolders: tuple[str, ...], files: tuple[str, ...] = ()) -> list[Path]:
+    """Temporaries left behind by interrupted writes: anywhere below ``root``'s ``subfolders`` (the
+    folders sdfrender writes there), and those of the ``files`` it writes in ``root`` itself; nowhere else."""
+    root = Path(root)
+    candidates = [path for name in files for path in root.glob(f"{Path(name).stem}{TEMP_MARK}*{Path(name).suffix}")]
+    for name in subfolders:
+        candidates += (root / name).rglob(f"*{TEMP_MARK}*")
+    return sorted(path for path in candidates if path.is_file() and not path.is_symlink() and is_temporary(path))

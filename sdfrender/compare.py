@@ -7,6 +7,9 @@ mesh metrics' means and the image metrics' means, from each experiment's
 ``EXP/eval/metrics.json`` of the same split. Writes ``compare.md``,
 ``compare.csv``, ``compare.html`` (table and bar plots) and ``chamfer.svg``
 into OUT, each atomically. The best value of each column is marked.
+Experiments are compared only when they were evaluated on the same dataset
+(the one each was trained on, ``EXP/dataset.json``) and, for image metrics,
+over the same rig.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ class Row:
     epochs: int
     parameters: int
     values: dict[tuple[str, str], float | None]
+    dataset: str | None = None  # the dataset folder it was trained on, where recorded
+    rig: str | None = None      # the rig of its image metrics, where it has them
 
 
 def variant_name(network) -> str:
@@ -73,7 +78,11 @@ def read_row(experiment: Path, split: str) -> Row:
     metrics_file = experiment / "eval" / "metrics.json"
     if not metrics_file.is_file():
         raise CompareError(f"{experiment}: not evaluated; run 'sdfrender evaluate {experiment} --split {split}' first")
-    metrics = json.loads(metrics_file.read_text())
+    try:
+        metrics = json.loads(metrics_file.read_text())
+        metrics["summary"].items()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise CompareError(f"{metrics_file}: unreadable; run 'sdfrender evaluate {experiment} --split {split}' again") from None
     if metrics.get("split") != split:
         raise CompareError(f"{metrics_file}: evaluates split {metrics.get('split')!r}, not {split!r}; "
                            f"run 'sdfrender evaluate {experiment} --split {split}'")
@@ -81,11 +90,32 @@ def read_row(experiment: Path, split: str) -> Row:
     parameters = sum(parameter.numel() for parameter in SDFNetwork(spec.network).parameters())
     values = {(name, statistic): metrics["summary"].get(name, {}).get(statistic) for name, statistic in COLUMNS}
     return Row(variant_name(spec.network), experiment, metrics["shapes_ok"], metrics["shapes_failed"],
-               spec.training.epochs, parameters, values)
+               spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig"))
+
+
+def _trained_on(experiment: Path) -> str | None:
+    from .reconstruct import ReconstructError, experiment_dataset
+
+    try:
+        return str(experiment_dataset(experiment, None).root)
+    except ReconstructError:
+        return None
+
+
+def _check_comparable(rows: list[Row]) -> None:
+    """Refuse experiments evaluated on different datasets or over different rigs, naming two of them."""
+    for what in ("dataset", "rig"):
+        known = [row for row in rows if getattr(row, what) is not None]
+        other = next((row for row in known if getattr(row, what) != getattr(known[0], what)), None)
+        if other is not None:
+            raise CompareError(f"{known[0].experiment} and {other.experiment} were evaluated on different {what}s "
+                               f"({getattr(known[0], what)} and {getattr(other, what)}); compare experiments of one "
+                               f"dataset, evaluated over one rig")
 
 
 def compare(experiments: list[Path], split: str, out: Path) -> list[Row]:
     rows = sorted((read_row(experiment, split) for experiment in experiments), key=_order)
+    _check_comparable(rows)
     out = Path(out)
     best = _best(rows)
     for name, text in (("compare.md", _markdown(rows, best, split)), ("compare.csv", _csv(rows)),

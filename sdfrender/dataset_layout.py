@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from .shape_ids import shape_path
+from .splits import check_split_name
+
 MANIFEST_NAME = "prepare.json"
 
 
@@ -19,28 +22,35 @@ class DatasetLayout:
         return self.root / MANIFEST_NAME
 
     def samples(self, shape_id: str) -> Path:
-        return self.root / "samples" / f"{shape_id}.npz"
+        return shape_path(self.root / "samples", shape_id, ".npz")
 
     def surface(self, shape_id: str) -> Path:
-        return self.root / "surface" / f"{shape_id}.npz"
+        return shape_path(self.root / "surface", shape_id, ".npz")
 
     def normalization(self, shape_id: str) -> Path:
-        return self.root / "normalization" / f"{shape_id}.npz"
+        return shape_path(self.root / "normalization", shape_id, ".npz")
 
     def mesh(self, shape_id: str) -> Path:
-        return self.root / "meshes" / f"{shape_id}.ply"
+        return shape_path(self.root / "meshes", shape_id, ".ply")
 
     def split(self, name: str) -> Path:
-        return self.root / "splits" / f"{name}.json"
+        return self.root / "splits" / f"{check_split_name(name)}.json"
 
     def split_shapes(self, name: str) -> list[str]:
         """Shape ids of a split, in a stable order; an unknown split is an error listing the known ones."""
         from .splits import SplitError, read_split, split_shape_ids
 
+        if not self.root.is_dir():
+            raise SplitError(f"{self.root}: no such dataset folder")
         if not self.split(name).is_file():
             known = sorted(path.stem for path in (self.root / "splits").glob("*.json"))
+            if not known and not self.manifest.is_file():
+                raise SplitError(f"{self.root}: not a dataset (no {MANIFEST_NAME}, no splits/); make one with 'sdfrender prepare'")
             raise SplitError(f"{self.root}: no split {name!r}; available: {', '.join(known) or 'none (run prepare)'}")
         return sorted(split_shape_ids(read_split(self.split(name))))
+
+    # the folders prepare writes, where it looks for temporaries of interrupted runs
+    SUBFOLDERS = ("samples", "surface", "normalization", "meshes", "splits")
 
     def shape_files(self, shape_id: str) -> list[Path]:
         """Every file a finished shape has; ``samples`` is written last."""

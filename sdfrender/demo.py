@@ -24,12 +24,13 @@ from .shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
 DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
 
 
-def train_arguments() -> list[str]:
-    """Those of the command that made the shipped model (with --spec scenes/default/default.json --data
-    OUT/data): bf16, in fp32 on a CPU that computes no bf16 natively (emulated bf16 is far slower)."""
+def train_precision() -> str:
+    """That of the command that made the shipped model (``train --spec scenes/default/default.json --data
+    OUT/data --precision bf16``): bf16, fp32 on a CPU that computes no bf16 natively (emulated bf16 is far
+    slower)."""
     from model.field import default_precision
 
-    return ["--precision", default_precision()]
+    return default_precision()
 
 
 def demo_meshes(folder: Path) -> list[Path]:
@@ -54,9 +55,9 @@ def install_shipped(experiment: Path) -> None:
 
 
 def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
-    from .cli import main
     from .evaluate import evaluate
-    from .prepare import PrepareConfig, prepare_dataset
+    from .folder_lock import exclusive_folder
+    from .prepare import PrepareConfig, PrepareError, prepare_dataset
     from .reconstruct import record_dataset, reconstruct
     from .render import DEFAULT_EVALUATOR
     from .render_backend import use_backend
@@ -65,21 +66,30 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
 
     use_backend("auto")
     out = Path(out)
-    sources = demo_meshes(out / "meshes")
-    data = out / "data"
-    summary = prepare_dataset(PrepareConfig(sources=sources, out=data, test_fraction=0.0),
-                              progress=progress)
-    if summary.failed:
-        raise RuntimeError(f"prepare failed on {summary.failures}")
-    experiment = out / "experiment"
-    if retrain:
-        quiet = [] if progress else ["--quiet"]
-        resume = ["--resume"] if (experiment / "checkpoints" / "latest.pt").is_file() else []
-        main(["train", "--spec", str(DEFAULT_SPEC), "--data", str(data), "--out", str(experiment),
-              *train_arguments(), *resume, *quiet])
-    else:
-        shipped_experiment()
-        install_shipped(experiment)
-    record_dataset(experiment, data, "train")
-    reconstruct(experiment, "train", None, "learned", 256, None, progress=progress)
-    return evaluate(experiment, "train", images=True, evaluator=resolve_evaluator(DEFAULT_EVALUATOR), progress=progress)
+    with exclusive_folder(out, "demo"):
+        sources = demo_meshes(out / "meshes")
+        data = out / "data"
+        summary = prepare_dataset(PrepareConfig(sources=sources, out=data, test_fraction=0.0), progress=progress)
+        if summary.failed:
+            raise PrepareError(f"prepare failed on {summary.failures}")
+        experiment = out / "experiment"
+        if retrain:
+            _retrain(experiment, data, progress)
+        else:
+            shipped_experiment()
+            install_shipped(experiment)
+        record_dataset(experiment, data, "train")
+        reconstruct(experiment, "train", None, "learned", 256, None, progress=progress)
+        return evaluate(experiment, "train", images=True, evaluator=resolve_evaluator(DEFAULT_EVALUATOR), progress=progress)
+
+
+def _retrain(experiment: Path, data: Path, progress: bool) -> None:
+    """Train the default spec from scratch as the shipped model was made (resuming a run cut short)."""
+    from model.spec import load_spec
+    from model.training import TrainOptions
+
+    from .dataset_training import train_on_dataset
+
+    options = TrainOptions(precision=train_precision(), progress=progress,
+                           resume=(experiment / "checkpoints" / "latest.pt").is_file())
+    train_on_dataset(load_spec(DEFAULT_SPEC), data, "train", experiment, options)

@@ -9,7 +9,9 @@ dataset's GT mesh over the fixed views of the ``evaluation`` rig
 (conventions, summary mean and median per metric over the reconstructed
 shapes, counts, and one entry per shape, failures included) and
 ``EXP/eval/metrics.csv`` (one row per shape) and ``EXP/eval/report.html``
-(:mod:`sdfrender.report`).
+(:mod:`sdfrender.report`). A shape whose files are missing or unreadable
+fails alone, with its reason; the three outputs are all made before any is
+written, so a run that stops leaves the previous complete set.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from .atomic_io import atomic_open, write_json
+from .folder_lock import exclusive_folder
 from .image_metrics import IMAGE_METRIC_NAMES
 from .mesh_metrics import METRIC_NAMES, mesh_metrics
-from .report import write_report
+from .report import report_page
 from .rigs import load_rig
 from .reconstruct import ReconstructError, ReconstructionLayout, experiment_dataset
+from .shape_ids import shape_path
 from .surface_samples import read_surface
 
 CONVENTIONS = {
@@ -48,31 +52,46 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     layout = ReconstructionLayout(Path(experiment), split)
     if not layout.manifest.is_file():
         raise ReconstructError(f"{experiment}: no reconstructions of split {split!r}; run 'sdfrender reconstruct {experiment} --split {split}' first")
-    reconstructions = json.loads(layout.manifest.read_text())["shapes"]
+    try:
+        reconstructions = json.loads(layout.manifest.read_text())["shapes"]
+        if not isinstance(reconstructions, dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
     dataset = experiment_dataset(experiment, data)
-    shapes = {}
-    for shape_id, record in sorted(reconstructions.items()):
-        if record["status"] != "ok":
-            shapes[shape_id] = {"status": "failed", "error": record.get("error", "")}
-            continue
-        rng = np.random.default_rng(seed)
-        predicted = read_surface(layout.mesh(shape_id), points, rng)
-        truth = read_surface(dataset.surface(shape_id), points, rng)
-        shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
     if images:
-        _add_image_metrics(layout, dataset, shapes, evaluator, rig, progress)
-    scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
-    names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
-    summary = {name: _summary([entry[name] for entry in scored]) for name in names}
-    report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
-              "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
-    if images:
-        report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
+        rig_used = load_rig(rig)  # a bad rig is refused before any work
     out = Path(experiment) / "eval"
-    write_json(out / "metrics.json", report)
-    with atomic_open(out / "metrics.csv", "w") as handle:
-        handle.write(_csv(shapes))
-    write_report(Path(experiment), report)
+    with exclusive_folder(out, "evaluate"):
+        shapes = {}
+        for shape_id, record in sorted(reconstructions.items()):
+            if not isinstance(record, dict) or record.get("status") != "ok":
+                error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
+                shapes[shape_id] = {"status": "failed", "error": error}
+                continue
+            rng = np.random.default_rng(seed)
+            try:
+                predicted = read_surface(layout.mesh(shape_id), points, rng)
+                truth = read_surface(dataset.surface(shape_id), points, rng)
+            except (OSError, ValueError) as error:  # MeshError, ShapeIdError: this shape alone fails
+                shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
+                continue
+            shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
+        if images:
+            _add_image_metrics(layout, dataset, shapes, evaluator, rig_used, progress)
+        scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
+        names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
+        summary = {name: _summary([entry[name] for entry in scored]) for name in names}
+        report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
+                  "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
+        if images:
+            report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
+        page = report_page(Path(experiment), report)  # made first: a failure here leaves the old outputs
+        write_json(out / "metrics.json", report)
+        with atomic_open(out / "metrics.csv", "w") as handle:
+            handle.write(_csv(shapes))
+        with atomic_open(out / "report.html", "w") as handle:
+            handle.write(page)
     return report
 
 
@@ -81,10 +100,10 @@ def _summary(values: list[float]) -> dict[str, float]:
     return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
 
 
-def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig_name: str,
-                       progress: bool) -> None:
+def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig, progress: bool) -> None:
     """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image
-    metrics. A shape's render is kept while its code, the network, the GT, rig and evaluator are the same
+    metrics, or fail the shape whose code or GT mesh is missing or unreadable. A shape's render is kept
+    while its code, the network, the GT, rig and evaluator are the same
     (:func:`~sdfrender.render.render_turntable` resumes)."""
     from model.checkpoint import load_trained
 
@@ -93,14 +112,22 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
     from .render_backend import use_backend
 
     use_backend("auto")
-    rig = load_rig(rig_name)
     trained = load_trained(layout.experiment)
     for shape_id, entry in shapes.items():
         if entry["status"] != "ok":
             continue
-        out = layout.experiment / "eval" / "renders" / shape_id
-        report = render_turntable(rig, out, reconstructed_field(trained, layout.code(shape_id)), dataset.mesh(shape_id),
-                                  evaluator, label=shape_id, progress=progress)
+        code, gt_mesh = layout.code(shape_id), dataset.mesh(shape_id)
+        missing = [path for path in (code, gt_mesh) if not path.is_file()]
+        if missing:
+            shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {missing[0]} is missing"}
+            continue
+        out = shape_path(layout.experiment / "eval" / "renders", shape_id)
+        try:
+            report = render_turntable(rig, out, reconstructed_field(trained, code), gt_mesh, evaluator, label=shape_id,
+                                      progress=progress)
+        except ValueError as error:  # CheckpointError, RenderError: this shape alone fails
+            shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
+            continue
         entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
 
 

@@ -6,9 +6,6 @@ import difflib
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
-
 class ShapeNotFound(LookupError):
     """An unknown shape id; the message lists near matches."""
 
@@ -24,20 +21,28 @@ class ExperimentShape:
 
 def reconstructed_ids(experiment: Path) -> dict[str, Path]:
     """Every fitted code below EXP/reconstructions, by shape id."""
+    from .atomic_io import is_temporary
+
     found = {}
     for code in sorted(Path(experiment).glob("reconstructions/*/codes/*/*.pt")):
-        found.setdefault(f"{code.parent.name}/{code.stem}", code)
+        if not is_temporary(code):  # a write that was interrupted, not a shape
+            found.setdefault(f"{code.parent.name}/{code.stem}", code)
     return found
 
 
 def reconstructed_field(trained, code: Path):
     """The field of a fitted code file (``EXP/reconstructions/<split>/codes/...``) around the trained network."""
+    from model.checkpoint import CheckpointError, load_tensors
     from model.field import ShapeField
     from model.network import AutoDecoder, new_codes
 
     model, _, spec = trained
     fitted = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
-    fitted.codes.load_state_dict(torch.load(code, map_location="cpu", weights_only=False)["codes"])
+    state = load_tensors(code, "fitted code file")
+    try:
+        fitted.codes.load_state_dict(state["codes"])
+    except (KeyError, TypeError, RuntimeError, AttributeError):
+        raise CheckpointError(f"{code}: not a fitted code of this experiment's network") from None
     return ShapeField(fitted, 0)
 
 

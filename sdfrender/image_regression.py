@@ -1,8 +1,13 @@
 """Visual regression: compare depth and normal renders with stored references, and show what changed.
 
 A *render set* is a list of views (:class:`DepthNormals`), stored as a
-folder of float32 EXRs ``<view>_depth.exr`` (``Z``) and ``<view>_normal.exr``
-(``RGB``) plus ``render_set.json`` (what made it and any derived metrics).
+folder of float32 EXRs, a depth (``Z``) and a normal (``RGB``) image per
+view, plus ``render_set.json`` (what made it, any derived metrics, and the
+images' file names). A set is replaced without a moment in which the folder
+holds no complete one: the new images are written under names of their own,
+then ``render_set.json`` is renamed over the old one (the switch), then the
+old images are removed. (A ``render_set.json`` without ``files`` names its
+images ``<view>_depth.exr`` and ``<view>_normal.exr``.)
 Renders here are deterministic up to float summation order (threads), so
 the comparison is strict but not bitwise, per view:
 
@@ -21,6 +26,7 @@ difference images (PNG) and an ``index.html`` that explains them.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from html import escape
@@ -35,6 +41,10 @@ from .render_images import DepthNormals
 
 SET_FILE = "render_set.json"
 AMPLIFY = 10.0  # difference images span 0 .. AMPLIFY x tolerance
+
+
+class RenderSetError(ValueError):
+    """A stored render set that cannot be read, with the folder and the reason."""
 
 
 @dataclass(frozen=True)
@@ -85,26 +95,45 @@ class Comparison:
 
 
 def save_render_set(folder: Path, render_set: RenderSet) -> None:
-    """Write a render set into a temporary folder, then swap it for the folder's previous one."""
+    """Store ``render_set`` in ``folder``, replacing the set there without a moment of none (module docstring)."""
     folder = Path(folder)
-    staging = folder.with_name(folder.name + ".writing")
-    if staging.exists():
-        shutil.rmtree(staging)
+    folder.mkdir(parents=True, exist_ok=True)
+    tag = f"{os.getpid()}-{os.urandom(4).hex()}"
+    files = []
     for index, view in enumerate(render_set.views):
-        write_exr(staging / f"{index:03d}_depth.exr", {"Z": view.depth})
-        write_exr(staging / f"{index:03d}_normal.exr", {"RGB": view.normals})
-    write_json(staging / SET_FILE, {"views": len(render_set.views), "about": render_set.about, "derived": render_set.derived})
-    if folder.exists():
-        shutil.rmtree(folder)
-    staging.rename(folder)
+        names = [f"{index:03d}_depth.{tag}.exr", f"{index:03d}_normal.{tag}.exr"]
+        write_exr(folder / names[0], {"Z": view.depth})
+        write_exr(folder / names[1], {"RGB": view.normals})
+        files.append(names)
+    write_json(folder / SET_FILE, {"views": len(render_set.views), "about": render_set.about,
+                                   "derived": render_set.derived, "files": files})
+    kept = {name for names in files for name in names}
+    for stale in folder.glob("*.exr"):  # the previous set's images, and those of an interrupted save
+        if stale.name not in kept:
+            stale.unlink()
 
 
 def load_render_set(folder: Path) -> RenderSet:
+    """The render set stored in ``folder``; a :class:`RenderSetError` for a missing or unreadable one."""
     folder = Path(folder)
-    record = json.loads((folder / SET_FILE).read_text())
-    views = [DepthNormals(read_exr(folder / f"{index:03d}_depth.exr")["Z"], read_exr(folder / f"{index:03d}_normal.exr")["RGB"])
-             for index in range(record["views"])]
-    return RenderSet(views, record["about"], record["derived"])
+    try:
+        record = json.loads((folder / SET_FILE).read_text())
+        count = record["views"]
+        files = record.get("files") or [[f"{index:03d}_depth.exr", f"{index:03d}_normal.exr"] for index in range(count)]
+        if not isinstance(count, int) or len(files) != count or not all(
+                isinstance(names, list) and len(names) == 2 and all(isinstance(n, str) and "/" not in n for n in names)
+                for names in files):
+            raise ValueError("its render_set.json lists no valid images")
+        absent = [name for names in files for name in names if not (folder / name).is_file()]
+        if absent:
+            raise FileNotFoundError(2, "missing", str(folder / absent[0]))
+        views = [DepthNormals(read_exr(folder / depth)["Z"], read_exr(folder / normal)["RGB"]) for depth, normal in files]
+        return RenderSet(views, record["about"], record["derived"])
+    except FileNotFoundError as error:
+        raise RenderSetError(f"{folder}: incomplete render set ({Path(error.filename or SET_FILE).name} is missing)") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RuntimeError) as error:  # RuntimeError: OpenEXR
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise RenderSetError(f"{folder}: unreadable render set ({reason})") from None
 
 
 def view_measures(reference: DepthNormals, result: DepthNormals) -> dict[str, float]:

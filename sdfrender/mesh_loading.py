@@ -6,6 +6,7 @@ names the file and the reason, so callers can report it and move on.
 
 from __future__ import annotations
 
+import io
 import os
 import warnings
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+TEXT_SUFFIXES = (".obj", ".off")  # read as text whatever the encoding of their comments and names
 
 
 class MeshError(ValueError):
@@ -42,7 +44,10 @@ def load_mesh(path: Path | str) -> TriangleMesh:
     """Read a mesh file (OBJ/OFF/PLY/STL/GLB), merge its parts and validate it.
 
     Materials, textures and UV seams are ignored: vertices are merged by
-    position, so a closed mesh with UV seams is closed again.
+    position, so a closed mesh with UV seams is closed again. OBJ and OFF
+    files are text whose numbers are ASCII; comments and names in another
+    encoding than UTF-8 (Latin-1, say) are read as Latin-1, which decodes any
+    byte, so the geometry is read whatever they hold.
     """
     import trimesh
 
@@ -60,13 +65,26 @@ def load_mesh(path: Path | str) -> TriangleMesh:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+            if path.suffix.lower() in TEXT_SUFFIXES:
+                loaded = trimesh.load(io.BytesIO(_as_utf8(path.read_bytes())), file_type=path.suffix.lower()[1:],
+                                      force="mesh", process=False, skip_materials=True)
+            else:
+                loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
     except Exception as error:  # trimesh raises many types for corrupt files
         reason = str(error).splitlines()[0] if str(error) else type(error).__name__
         raise MeshError(path, f"cannot parse mesh ({reason})") from None
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
     return validate_mesh(path, vertices, faces)
+
+
+def _as_utf8(data: bytes) -> bytes:
+    """Text as UTF-8: as it is when it decodes as UTF-8, else decoded as Latin-1."""
+    try:
+        data.decode("utf-8")
+        return data
+    except UnicodeDecodeError:
+        return data.decode("latin-1").encode("utf-8")
 
 
 def validate_mesh(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> TriangleMesh:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .mesh_loading import MESH_SUFFIXES, MeshError
+from .shape_ids import id_problem
 
 SHAPENET_MODEL_FILE = "models/model_normalized.obj"
 
@@ -58,7 +59,10 @@ def find_shapes(sources: list[Path | str]) -> tuple[list[ShapeSource], list[Mesh
             errors.append(error)
             continue
         for shape in found:
-            if shape.shape_id in shapes:
+            problem = id_problem(shape.shape_id)
+            if problem:
+                errors.append(MeshError(shape.path, f"cannot be named as a shape: id {shape.shape_id!r} {problem}"))
+            elif shape.shape_id in shapes:
                 errors.append(MeshError(shape.path, f"duplicate shape id {shape.shape_id} (also {shapes[shape.shape_id].path})"))
             else:
                 shapes[shape.shape_id] = shape

@@ -2,9 +2,12 @@
 
 Per shape: normalize to the unit sphere, orient the faces, sample signed
 distances and surface points, write the normalized mesh. Shapes run in
-parallel worker processes; every file is written atomically and the manifest
-``prepare.json`` is rewritten after each shape, so an interrupted run resumes
-where it stopped and a failed mesh never leaves partial output.
+parallel worker processes, which end with the main process however it ends;
+every file is written atomically and the manifest ``prepare.json`` is
+rewritten after each shape, so an interrupted run resumes where it stopped
+and a failed mesh never leaves partial output. One process writes a dataset
+at a time (:mod:`sdfrender.folder_lock`); a run with nothing to do writes
+nothing, so a finished dataset on read-only storage can be run again.
 """
 
 from __future__ import annotations
@@ -25,9 +28,11 @@ from .atomic_io import stale_temporaries, write_json, write_npz, write_ply
 from .config_cli import option
 from .dataset_layout import DatasetLayout
 from .doctor import require_llvm_backend
+from .folder_lock import exclusive_folder
 from .mesh_loading import MeshError, TriangleMesh, load_mesh
 from .mesh_sources import ShapeSource, find_shapes
 from .normalization import Normalization
+from .option_types import integer, number
 from .sdf_samples import SamplingConfig, sample_sdf, sample_surface
 from .signed_distance import orient_faces
 from .splits import keep_shapes, random_split, read_split, split_document, split_shape_ids
@@ -44,9 +49,10 @@ class PrepareConfig:
     sources: list[Path] = option(help="mesh files, folders of meshes (class = folder name) or a ShapeNetCore v2 tree", positional=True)
     out: Path = option(help="dataset folder to write (created; an existing one is resumed)")
     sampling: SamplingConfig = SamplingConfig()
-    workers: int = option(os.cpu_count() or 1, "parallel worker processes")
-    test_fraction: float = option(0.2, "fraction of each class held out in splits/test.json")
-    seed: int = option(0, "seed of the samples and of the train/test split")
+    workers: int = option(os.cpu_count() or 1, "parallel worker processes", type=integer(minimum=1))
+    test_fraction: float = option(0.2, "fraction of each class held out in splits/test.json, in [0, 1)",
+                                  type=number(minimum=0, below=1))
+    seed: int = option(0, "seed of the samples and of the train/test split", type=integer(minimum=0))
     split_file: list[Path] = option([], "DeepSDF split file(s) to use instead of a random split; only listed shapes are prepared")
     dataset_name: str = option("", "dataset key inside the split files (default: the --out folder's name)")
     overwrite: bool = option(False, "redo every shape, even finished ones, and accept changed sampling settings")
@@ -76,27 +82,33 @@ def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSumm
         if missing:
             print(f"warning: {len(missing)} shapes in the split files were not found, e.g. {missing[0]}", file=sys.stderr)
         shapes = [shape for shape in shapes if shape.shape_id in set(listed)]
-    manifest = _open_manifest(layout, config)
-    for temporary in stale_temporaries(layout.root):
-        temporary.unlink()
-
     summary = PrepareSummary(failures=[str(error) for error in source_errors])
     for error in source_errors:
         print(f"error: {error}", file=sys.stderr)
-    todo = [shape for shape in shapes if config.overwrite or not _is_finished(layout, manifest, shape)]
-    summary.skipped = len(shapes) - len(todo)
-    if summary.skipped:
-        print(f"{summary.skipped} shapes already prepared in {layout.root}, skipping them")
+    if _nothing_to_do(layout, config, shapes, listed):  # writes nothing: read-only datasets re-run
+        summary.skipped = len(shapes)
+        print(f"{summary.skipped} shapes already prepared in {layout.root}, nothing to do")
+        return summary
 
-    for record in _run_jobs(todo, layout, config, progress):
-        manifest["shapes"][record["shape_id"]] = record
-        write_json(layout.manifest, manifest)
-        if record["status"] == "ok":
-            summary.prepared += 1
-        else:
-            summary.failures.append(record["error"])
-
-    _write_splits(layout, manifest, config, listed)
+    with exclusive_folder(layout.root, "prepare"):
+        made_by_prepare = layout.manifest.is_file()  # only a dataset's own temporaries are ever removed
+        manifest = _open_manifest(layout, config)
+        if made_by_prepare:
+            for temporary in stale_temporaries(layout.root, DatasetLayout.SUBFOLDERS, (layout.manifest.name,)):
+                temporary.unlink()
+        todo = [shape for shape in shapes if config.overwrite or not _is_finished(layout, manifest, shape)]
+        summary.skipped = len(shapes) - len(todo)
+        if summary.skipped:
+            print(f"{summary.skipped} shapes already prepared in {layout.root}, skipping them")
+        for record in _run_jobs(todo, layout, config, progress):
+            manifest["shapes"][record["shape_id"]] = record
+            write_json(layout.manifest, manifest)
+            if record["status"] == "ok":
+                summary.prepared += 1
+            else:
+                summary.failures.append(record["error"])
+        for path, document in _changed_splits(layout, manifest, config, listed).items():
+            write_json(path, document)
     return summary
 
 
@@ -108,25 +120,31 @@ def load_normalized(path: Path | str) -> tuple[TriangleMesh, Normalization]:
 
 
 def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed: int) -> dict:
-    """Prepare one shape; return its manifest record (never raises for bad meshes)."""
+    """Prepare one shape; return its manifest record (never raises for bad meshes). A shape that fails
+    leaves none of its files."""
     layout = DatasetLayout(root)
     record = {"shape_id": shape.shape_id, "source": str(shape.path)}
     start = time.perf_counter()
+    normalization_file, surface_file, mesh_file, samples_file = layout.shape_files(shape.shape_id)
     try:
         mesh, normalization = load_normalized(shape.path)
         loaded = time.perf_counter()
         rng = np.random.default_rng([seed, zlib.crc32(shape.shape_id.encode())])
         surface_points, surface_normals = sample_surface(mesh, sampling.surface_samples, rng)
         pos, neg = sample_sdf(mesh, sampling, rng)
+        if len(pos) == 0 or len(neg) == 0:
+            raise MeshError(shape.path, f"no {'outside' if len(pos) == 0 else 'inside'} samples among {sampling.samples}; "
+                            "raise --samples")
         sampled = time.perf_counter()
-        write_npz(layout.normalization(shape.shape_id), **normalization.to_npz_dict())
-        write_npz(layout.surface(shape.shape_id), points=surface_points.astype(np.float32), normals=surface_normals.astype(np.float32))
-        write_ply(layout.mesh(shape.shape_id), mesh.vertices, mesh.faces)
-        write_npz(layout.samples(shape.shape_id), pos=pos, neg=neg)
-    except MeshError as error:
-        return {**record, "status": "failed", "error": str(error)}
+        write_npz(normalization_file, **normalization.to_npz_dict())
+        write_npz(surface_file, points=surface_points.astype(np.float32), normals=surface_normals.astype(np.float32))
+        write_ply(mesh_file, mesh.vertices, mesh.faces)
+        write_npz(samples_file, pos=pos, neg=neg)  # last: it marks the shape finished
     except Exception as error:  # an unexpected failure of one mesh must not stop the others
-        return {**record, "status": "failed", "error": f"{shape.path}: {type(error).__name__}: {error}".splitlines()[0]}
+        for path in layout.shape_files(shape.shape_id):
+            path.unlink(missing_ok=True)
+        reason = str(error) if isinstance(error, MeshError) else f"{shape.path}: {type(error).__name__}: {error}"
+        return {**record, "status": "failed", "error": reason.splitlines()[0]}
     import trimesh
 
     return {
@@ -156,7 +174,7 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
         max_workers=workers,
         mp_context=get_context("spawn"),
         initializer=_init_worker,
-        initargs=(max(1, (os.cpu_count() or 1) // workers),),
+        initargs=(os.getpid(), max(1, (os.cpu_count() or 1) // workers)),
     ) as pool:
         futures = {pool.submit(prepare_shape, shape, layout.root, config.sampling, config.seed): shape for shape in todo}
         try:
@@ -174,11 +192,37 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
     bar.close()
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(parent: int, threads: int) -> None:
+    _die_with(parent)
     import drjit as dr
 
     os.environ["IGL_NUM_THREADS"] = str(threads)  # read by libigl on first use
     dr.set_thread_count(threads)  # the distance search's and the exact winding number's kernels
+
+
+def _die_with(parent: int) -> None:
+    """Have the kernel kill this worker when ``parent``, the process that started it, ends (Linux), so a
+    killed ``prepare`` leaves no worker behind; elsewhere a thread watches for the parent to go."""
+    import ctypes
+    import signal
+    import threading
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        set_death_signal = 1  # PR_SET_PDEATHSIG
+        if libc.prctl(set_death_signal, signal.SIGKILL, 0, 0, 0) == 0:
+            if os.getppid() != parent:  # it ended while this worker was starting
+                os._exit(1)
+            return
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> bool:
@@ -215,13 +259,32 @@ def _listed_shapes(split_files: list[Path]) -> list[str] | None:
     return [shape_id for path in split_files for shape_id in split_shape_ids(read_split(path))]
 
 
-def _write_splits(layout: DatasetLayout, manifest: dict, config: PrepareConfig, listed: list[str] | None) -> None:
+def _nothing_to_do(layout: DatasetLayout, config: PrepareConfig, shapes: list[ShapeSource], listed) -> bool:
+    """Whether the dataset already holds every shape, finished, with these settings, and its splits."""
+    if config.overwrite or not layout.manifest.is_file():
+        return False
+    try:
+        manifest = _open_manifest(layout, config)
+    except PrepareError:
+        return False  # said again, under the lock
+    return all(_is_finished(layout, manifest, shape) for shape in shapes) and \
+        not _changed_splits(layout, manifest, config, listed)
+
+
+def _changed_splits(layout: DatasetLayout, manifest: dict, config: PrepareConfig, listed: list[str] | None) -> dict:
+    """The split files to write, by path: those whose content would change."""
     ready = sorted(shape_id for shape_id, record in manifest["shapes"].items() if record["status"] == "ok")
     if listed is not None:
-        for path in config.split_file:
-            write_json(layout.split(Path(path).stem), keep_shapes(read_split(path), set(ready)))
-        return
-    dataset = config.dataset_name or layout.root.resolve().name
-    train, test = random_split(ready, config.test_fraction, config.seed)
-    write_json(layout.split("train"), split_document(dataset, train))
-    write_json(layout.split("test"), split_document(dataset, test))
+        documents = {layout.split(Path(path).stem): keep_shapes(read_split(path), set(ready)) for path in config.split_file}
+    else:
+        dataset = config.dataset_name or layout.root.resolve().name
+        train, test = random_split(ready, config.test_fraction, config.seed)
+        documents = {layout.split("train"): split_document(dataset, train), layout.split("test"): split_document(dataset, test)}
+    return {path: document for path, document in documents.items() if _json_or_none(path) != document}
+
+
+def _json_or_none(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None

@@ -6,7 +6,8 @@ Outputs, per split, in ``EXP/reconstructions/<split>/``:
 writes ``meshes_original/`` in the mesh's input frame) and
 ``reconstruct.json`` (per shape: status or error, seconds for fit and mesh,
 SDF evaluations used by meshing and by a dense grid). Every file is written
-atomically and finished shapes are skipped, so a run resumes.
+atomically and finished shapes are skipped, so a run resumes; temporaries of
+an interrupted run are removed. One process writes a split's folder at a time.
 """
 
 from __future__ import annotations
@@ -20,9 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic_io import atomic_open, write_json, write_ply
+from .atomic_io import atomic_open, stale_temporaries, write_json, write_ply
 from .dataset_layout import DatasetLayout
+from .folder_lock import exclusive_folder
 from .normalization import Normalization
+from .shape_ids import shape_path
+from .splits import check_split_name
 
 DATASET_RECORD = "dataset.json"
 
@@ -36,19 +40,21 @@ class ReconstructionLayout:
     experiment: Path
     split: str
 
+    SUBFOLDERS = ("codes", "meshes", "meshes_original")
+
     @property
     def root(self) -> Path:
-        return self.experiment / "reconstructions" / self.split
+        return self.experiment / "reconstructions" / check_split_name(self.split)
 
     @property
     def manifest(self) -> Path:
         return self.root / "reconstruct.json"
 
     def code(self, shape_id: str) -> Path:
-        return self.root / "codes" / f"{shape_id}.pt"
+        return shape_path(self.root / "codes", shape_id, ".pt")
 
     def mesh(self, shape_id: str, original_frame: bool = False) -> Path:
-        return self.root / ("meshes_original" if original_frame else "meshes") / f"{shape_id}.ply"
+        return shape_path(self.root / ("meshes_original" if original_frame else "meshes"), shape_id, ".ply")
 
 
 def record_dataset(experiment: Path, data: Path, split: str) -> None:
@@ -62,20 +68,21 @@ def experiment_dataset(experiment: Path, data: Path | None) -> DatasetLayout:
     record = Path(experiment) / DATASET_RECORD
     if not record.is_file():
         raise ReconstructError(f"{experiment}: no {DATASET_RECORD} says which dataset it was trained on; pass --data")
-    return DatasetLayout(Path(json.loads(record.read_text())["data"]))
+    try:
+        data = json.loads(record.read_text())["data"]
+        if not isinstance(data, str):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ReconstructError(f'{record}: unreadable (expected {{"data": "<dataset folder>", ...}}); pass --data') from None
+    return DatasetLayout(Path(data))
 
 
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
                 fit, original_frame: bool = False, progress: bool = True) -> dict:
     """Fit and mesh every shape of ``split``; return the manifest."""
-    from tqdm import tqdm
-
     from model.checkpoint import load_trained
-    from model.field import ShapeField, default_precision
-    from model.fitting import fit_shape
-    from model.meshing import extract_mesh
 
-    model, trained_ids, spec = load_trained(experiment)
+    trained = model, trained_ids, spec = load_trained(experiment)
     dataset = experiment_dataset(experiment, data)
     shape_ids = dataset.split_shapes(split)
     untrained = sorted(set(shape_ids) - set(trained_ids))
@@ -83,29 +90,46 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
                                f"was not trained on, e.g. {', '.join(untrained[:3])}")
     layout = ReconstructionLayout(Path(experiment), split)
-    manifest = json.loads(layout.manifest.read_text()) if layout.manifest.is_file() else {"shapes": {}}
+    with exclusive_folder(layout.root, "reconstruct"):
+        for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
+            temporary.unlink()
+        return _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress)
+
+
+def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress) -> dict:
+    from tqdm import tqdm
+
+    from model.array_files import read_npz
+    from model.field import ShapeField, default_precision
+    from model.fitting import fit_shape
+    from model.meshing import extract_mesh
+
+    model, trained_ids, spec = trained
+    manifest = _read_manifest(layout)
     settings = {"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
     precision = fit.precision if fit is not None else default_precision()
-    bar = tqdm(shape_ids, desc=f"reconstruct {split}", unit="shape", disable=not progress, file=sys.stderr)
+    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split}", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
             continue
         record = {"status": "ok"}
         start = time.perf_counter()
-        if source == "learned":
+        try:
+            normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
+                if original_frame else None
+            samples = None if source == "learned" else _fit_samples(dataset, shape_id, source)
+        except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
+            manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
+            bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
+            write_json(layout.manifest, manifest)
+            continue
+        if samples is None:
             fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
         else:
-            try:
-                positive, negative = _fit_samples(dataset, shape_id, source)
-            except (OSError, KeyError, ValueError) as error:
-                manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its samples ({error})"}
-                bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
-                write_json(layout.manifest, manifest)
-                continue
-            fitted, losses = fit_shape(model.network, spec.training, positive, negative, fit)
+            fitted, losses = fit_shape(model.network, spec.training, *samples, fit)
         fitted_at = time.perf_counter()
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
@@ -115,14 +139,26 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
         if mesh.ok:
             write_ply(layout.mesh(shape_id), mesh.vertices, mesh.faces)
-            if original_frame:
-                normalization = Normalization.from_npz(np.load(dataset.normalization(shape_id)))
+            if normalization is not None:
                 write_ply(layout.mesh(shape_id, True), normalization.invert(mesh.vertices), mesh.faces)
         else:
             record.update(status="failed", error=f"{shape_id}: {mesh.message}")
             bar.write(f"error: {record['error']}", file=sys.stderr)
         manifest["shapes"][shape_id] = record
         write_json(layout.manifest, manifest)
+    return manifest
+
+
+def _read_manifest(layout: ReconstructionLayout) -> dict:
+    """The split's ``reconstruct.json`` (empty where there is none yet)."""
+    if not layout.manifest.is_file():
+        return {"shapes": {}}
+    try:
+        manifest = json.loads(layout.manifest.read_text())
+        if not isinstance(manifest.get("shapes"), dict):
+            raise TypeError
+    except (OSError, ValueError, TypeError, AttributeError):
+        raise ReconstructError(f"{layout.manifest}: unreadable manifest; delete {layout.root} to reconstruct the split again") from None
     return manifest
 
 
@@ -139,10 +175,12 @@ def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
 
 def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:
     from model.fitting import surface_point_samples
+    from model.samples import read_samples
+
+    from .surface_samples import read_surface
 
     if source == "sdf":
-        with np.load(dataset.samples(shape_id)) as data:
-            return torch.from_numpy(data["pos"].astype(np.float32)), torch.from_numpy(data["neg"].astype(np.float32))
-    with np.load(dataset.surface(shape_id)) as data:
-        points, normals = (torch.from_numpy(data[key].astype(np.float32)) for key in ("points", "normals"))
-    return surface_point_samples(points, normals)
+        pos, neg = read_samples(dataset.samples(shape_id))
+        return torch.from_numpy(pos), torch.from_numpy(neg)
+    points, normals = read_surface(dataset.surface(shape_id), None, None)
+    return surface_point_samples(*(torch.from_numpy(array.astype(np.float32)) for array in (points, normals)))

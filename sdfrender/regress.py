@@ -6,20 +6,23 @@ normal images with references stored in ``EXP/regress/references/<id>/``
 (:mod:`sdfrender.image_regression`, the comparison of the project's own
 suite). The first run, or ``--update``, stores the references; later runs
 exit 1 when any shape changed and write a diff page per changed shape into
-``EXP/regress/changes/<id>/index.html``.
+``EXP/regress/changes/<id>/index.html``. A missing or unreadable reference is
+no change: it stops the run before any rendering (exit 2), and ``--update``
+replaces it. One process writes ``EXP/regress`` at a time.
 """
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .folder_lock import exclusive_folder
 from .image_metrics import view_metrics
-from .image_regression import SET_FILE, Comparison, RenderSet, Tolerance, compare_render_sets, load_render_set, \
-    save_render_set, write_diff_page
+from .image_regression import SET_FILE, Comparison, RenderSet, RenderSetError, Tolerance, compare_render_sets, \
+    load_render_set, save_render_set, write_diff_page
+from .shape_ids import shape_path
 
 DEFAULT_RIG = "regression"
 
@@ -81,35 +84,44 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
     if unknown:
         raise ShapeNotFound(f"{experiment}: no training shape {unknown[0]!r} (regress renders training shapes)")
     root = experiment / "regress"
-    stored, comparisons, pages = [], [], {}
     selected = shapes or shape_ids
-    if not update:
-        _check_references_fit(root, selected, neural_about(rig, evaluator))
-    for shape_id in tqdm(selected, desc="regress", unit="shape", disable=not progress, file=sys.stderr):
-        result, _ = render_views(rig, ShapeField(model, shape_ids.index(shape_id)), None, evaluator)
-        reference_folder = root / "references" / shape_id
-        if update or not reference_folder.is_dir():
-            if reference_folder.is_dir():
-                comparisons.append(compare_render_sets(shape_id, load_render_set(reference_folder), result, tolerance))
-            save_render_set(reference_folder, result)
-            stored.append(shape_id)
-            continue
-        reference = load_render_set(reference_folder)
-        comparison = compare_render_sets(shape_id, reference, result, tolerance)
-        comparisons.append(comparison)
-        change_folder = root / "changes" / shape_id
-        if comparison.passed:
-            shutil.rmtree(change_folder, ignore_errors=True)
-        else:
-            pages[shape_id] = write_diff_page(change_folder, reference, result, comparison, *rig.depth_range())
+    references = {} if update else _references(root, selected, neural_about(rig, evaluator))
+    stored, comparisons, pages = [], [], {}
+    with exclusive_folder(root, "regress"):
+        for shape_id in tqdm(selected, desc="regress", unit="shape", disable=not progress, file=sys.stderr):
+            result, _ = render_views(rig, ShapeField(model, shape_ids.index(shape_id)), None, evaluator)
+            reference_folder = shape_path(root / "references", shape_id)
+            if update or shape_id not in references:
+                try:
+                    comparisons.append(compare_render_sets(shape_id, load_render_set(reference_folder), result, tolerance))
+                except RenderSetError:  # none yet, or one that cannot be read: replaced all the same
+                    pass
+                save_render_set(reference_folder, result)
+                stored.append(shape_id)
+                continue
+            comparison = compare_render_sets(shape_id, references[shape_id], result, tolerance)
+            comparisons.append(comparison)
+            change_folder = shape_path(root / "changes", shape_id)
+            if comparison.passed:
+                shutil.rmtree(change_folder, ignore_errors=True)
+            else:
+                pages[shape_id] = write_diff_page(change_folder, references[shape_id], result, comparison, *rig.depth_range())
     return RegressResult(stored, comparisons, pages)
 
 
-def _check_references_fit(root: Path, shape_ids: list[str], about: dict) -> None:
-    """Refuse, before rendering anything, references made with another rig or evaluator."""
+def _references(root: Path, shape_ids: list[str], about: dict) -> dict[str, RenderSet]:
+    """The stored references of ``shape_ids`` (shapes without one are left out: theirs is stored); refused,
+    before anything is rendered, when one cannot be read or was made with another rig or evaluator."""
+    found = {}
     for shape_id in shape_ids:
-        record = root / "references" / shape_id / SET_FILE
-        stored = json.loads(record.read_text())["about"] if record.is_file() else about
-        if stored != about:
-            raise RegressError(f"{record.parent}: references made with {stored}, this run uses {about}; "
+        folder = shape_path(root / "references", shape_id)
+        if not (folder / SET_FILE).is_file() and not any(folder.glob("*.exr")):
+            continue
+        try:
+            found[shape_id] = load_render_set(folder)
+        except RenderSetError as error:
+            raise RegressError(f"{error}; run 'sdfrender regress --update' to replace the references") from None
+        if found[shape_id].about != about:
+            raise RegressError(f"{folder}: references made with {found[shape_id].about}, this run uses {about}; "
                                "pass the same --evaluator/--rig, or --update to replace them")
+    return found

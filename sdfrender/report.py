@@ -14,12 +14,12 @@ and sets ``data-broken-images`` on ``<body>`` (the browser test reads it).
 
 from __future__ import annotations
 
-import json
 import platform
 from datetime import datetime, timezone
 from html import escape
 from importlib import metadata
 from pathlib import Path
+from urllib.parse import quote
 
 from .atomic_io import atomic_open
 from .metric_info import METRICS
@@ -64,6 +64,15 @@ window.addEventListener('load', function () {
 
 def write_report(experiment: Path, metrics: dict) -> Path:
     """Write ``EXP/eval/report.html`` from ``metrics`` (evaluate's metrics.json document); return its path."""
+    out = Path(experiment) / "eval" / "report.html"
+    page = report_page(experiment, metrics)
+    with atomic_open(out, "w") as handle:
+        handle.write(page)
+    return out
+
+
+def report_page(experiment: Path, metrics: dict) -> str:
+    """The HTML of ``EXP/eval/report.html`` for ``metrics`` (evaluate's metrics.json document)."""
     experiment = Path(experiment)
     out = experiment / "eval" / "report.html"
     sections = [
@@ -79,9 +88,7 @@ def write_report(experiment: Path, metrics: dict) -> Path:
             f"<title>sdfrender report: {escape(experiment.name)}</title><style>{STYLE}</style>"
             f"<script>{SCRIPT}</script></head>\n<body>\n<div id=\"broken\"></div>\n"
             + "\n".join(section for section in sections if section) + "\n</body></html>\n")
-    with atomic_open(out, "w") as handle:
-        handle.write(page)
-    return out
+    return page
 
 
 def _number(value) -> str:
@@ -131,13 +138,10 @@ def _plots(experiment: Path, metrics: dict) -> str:
 
 
 def _training_loss(experiment: Path) -> dict[str, tuple[list[float], list[float]]]:
-    from model.checkpoint import log_path
+    from model.checkpoint import read_training_log
 
-    path = log_path(experiment)
-    if not path.is_file():
-        return {}
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    points = [(record["epoch"], record["loss"]) for record in records if "loss" in record]
+    records = read_training_log(experiment)
+    points = [(record["epoch"], record["loss"]) for record in records if isinstance(record.get("loss"), (int, float))]
     return {"loss": ([x for x, _ in points], [y for _, y in points])} if points else {}
 
 
@@ -147,16 +151,16 @@ def _shape_rows(eval_folder: Path, metrics: dict) -> str:
     header = "".join(f"<th>{escape(name)} {METRICS[name].arrow}</th>" for name in names)
     rows = []
     for shape_id, entry in shapes.items():
-        renders = f"renders/{shape_id}"
+        view = f"renders/{shape_id}/frames/000"  # on disk; in links, each part URL-encoded (ids may hold # ? %)
+        url = escape(f"renders/{quote(shape_id)}")
         cells = "".join(f"<td>{_number(entry.get(name))}</td>" for name in names)
-        view = f"{renders}/frames/000"
         if (eval_folder / view / "gt_shaded.png").is_file():
-            figures = "".join(f"<figure><a href=\"{escape(view)}/{file}.png\"><img src=\"{escape(view)}/{file}.png\" "
+            figures = "".join(f"<figure><a href=\"{url}/frames/000/{file}.png\"><img src=\"{url}/frames/000/{file}.png\" "
                               f"alt=\"{escape(shape_id)} {label}\"></a>{label}</figure>"
                               for file, label in THUMBNAILS if (eval_folder / view / f"{file}.png").is_file())
-            links = (f"<a href=\"{escape(renders)}/turntable.gif\">turntable</a> &middot; "
-                     f"<a href=\"{escape(renders)}/frames/\">all views</a> &middot; "
-                     f"<a href=\"{escape(renders)}/render.json\">render.json</a>")
+            links = (f"<a href=\"{url}/turntable.gif\">turntable</a> &middot; "
+                     f"<a href=\"{url}/frames/\">all views</a> &middot; "
+                     f"<a href=\"{url}/render.json\">render.json</a>")
         else:
             figures, links = "<span class=\"note\">no renders (evaluated with --no-images)</span>", ""
         rows.append(f"<tr><td class=\"text\"><b>{escape(shape_id)}</b> &nbsp; {links}</td>{cells}</tr>"

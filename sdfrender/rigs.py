@@ -20,6 +20,9 @@ SCENES = Path(__file__).resolve().parents[1] / "scenes"
 RIGS = SCENES / "rigs"
 
 
+MAX_DISTANCE = 1000.0  # the unit sphere is then a few pixels wide at any usable fov
+
+
 class RigError(ValueError):
     """An invalid rig file or rig value, with a message that says which and why."""
 
@@ -36,19 +39,28 @@ class Rig:
     name: str = "custom"
 
     def validate(self) -> "Rig":
+        """The rig itself when every value has its type and range; else a :class:`RigError` naming the key."""
         where = f"rig {self.name!r}"
-        if not (isinstance(self.frames, int) and self.frames >= 1):
+        for key in ("frames", "resolution"):
+            if not _is_integer(getattr(self, key)):
+                raise RigError(f"{where}: {key} must be an integer, got {getattr(self, key)!r}")
+        for key in ("distance", "fov_deg", "azimuth_start_deg", "near_clip"):
+            if not _is_number(getattr(self, key)):
+                raise RigError(f"{where}: {key} must be a finite number, got {getattr(self, key)!r}")
+        if not self.frames >= 1:
             raise RigError(f"{where}: frames must be a positive integer, got {self.frames!r}")
-        if not (isinstance(self.resolution, int) and 8 <= self.resolution <= 4096):
+        if not 8 <= self.resolution <= 4096:
             raise RigError(f"{where}: resolution must be an integer in [8, 4096], got {self.resolution!r}")
         if not 0 < self.fov_deg < 170:
             raise RigError(f"{where}: fov_deg must lie in (0, 170), got {self.fov_deg}")
-        if not self.elevation_deg or any(not -89 <= e <= 89 for e in self.elevation_deg):
-            raise RigError(f"{where}: elevation_deg must be a non-empty list of angles in [-89, 89], got {list(self.elevation_deg)}")
-        if not self.distance > 1.0 + self.near_clip:
-            raise RigError(f"{where}: distance must exceed 1 + near_clip (the shape fills the unit sphere), got {self.distance}")
+        elevation = self.elevation_deg
+        if not isinstance(elevation, tuple) or not elevation or not all(_is_number(e) and -89 <= e <= 89 for e in elevation):
+            raise RigError(f"{where}: elevation_deg must be a non-empty list of angles in [-89, 89], got {list(elevation) if isinstance(elevation, tuple) else elevation!r}")
         if not 0 < self.near_clip < 1:
             raise RigError(f"{where}: near_clip must lie in (0, 1), got {self.near_clip}")
+        if not 1.0 + self.near_clip < self.distance <= MAX_DISTANCE:
+            raise RigError(f"{where}: distance must exceed 1 + near_clip (the shape fills the unit sphere) and be at most "
+                           f"{MAX_DISTANCE:g}, got {self.distance}")
         return self
 
     def depth_range(self) -> tuple[float, float]:
@@ -104,8 +116,12 @@ def load_rig(name_or_path: str) -> Rig:
             raise RigError(f"{name_or_path}: no such rig file or shipped rig (shipped: {', '.join(shipped_rigs())})")
     try:
         document = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise RigError(f"{path}: not valid JSON ({error})") from None
+    except OSError as error:
+        raise RigError(f"{path}: cannot read the rig ({error.strerror or error})") from None
+    if not isinstance(document, dict):
+        raise RigError(f"{path}: a rig is a JSON object of keys and values, got {type(document).__name__}")
     document.pop("description", None)
     fields = set(Rig.__dataclass_fields__) - {"name"}
     unknown = sorted(set(document) - fields)
@@ -115,8 +131,16 @@ def load_rig(name_or_path: str) -> Rig:
     if missing:
         raise RigError(f"{path}: missing rig keys {missing}")
     elevation = document["elevation_deg"]
-    document["elevation_deg"] = tuple(elevation if isinstance(elevation, list) else [elevation])
+    document["elevation_deg"] = tuple(elevation) if isinstance(elevation, list) else (elevation,)
     return Rig(**document, name=path.stem).validate()
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def pixel_centre_rays(sensor):

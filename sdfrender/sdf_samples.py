@@ -9,6 +9,7 @@ import numpy as np
 
 from .config_cli import option
 from .mesh_loading import TriangleMesh
+from .option_types import integer, number
 from .signed_distance import signed_distance
 
 
@@ -16,14 +17,17 @@ from .signed_distance import signed_distance
 class SamplingConfig:
     """How many samples a shape gets and how they are spread (DeepSDF's defaults)."""
 
-    samples: int = option(250_000, "SDF samples per shape")
+    samples: int = option(250_000, "SDF samples per shape, at least 100", type=integer(minimum=100))
     near_fraction: float = option(
-        47 / 50, "fraction of samples perturbed off the surface (DeepSDF: 47/50); the rest is uniform in [-1,1]^3"
+        47 / 50, "fraction of samples perturbed off the surface (DeepSDF: 47/50), in [0, 1]; the rest is uniform "
+        "in [-1,1]^3", type=number(minimum=0, maximum=1)
     )
     variances: tuple[float, float] = option(
-        (0.005, 0.0005), "variances of the two Gaussian perturbations, half of the near samples each"
+        (0.005, 0.0005), "variances (> 0) of the two Gaussian perturbations, half of the near samples each",
+        type=number(above=0)
     )
-    surface_samples: int = option(30_000, "area-weighted surface points with normals (ground truth of mesh metrics)")
+    surface_samples: int = option(30_000, "area-weighted surface points with normals (ground truth of mesh metrics), "
+                                  "at least 1", type=integer(minimum=1))
 
     def to_dict(self) -> dict:
         return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}

@@ -51,16 +51,16 @@ def copy_slim_experiment(experiment: Path, target: Path) -> None:
 
     import torch
 
-    from model.checkpoint import checkpoint_path, log_path, spec_path
+    from model.checkpoint import checkpoint_path, load_tensors, log_path, read_training_log, spec_path
 
     from .atomic_io import atomic_open
 
     experiment, target = Path(experiment), Path(target)
-    state = torch.load(checkpoint_path(experiment), map_location="cpu", weights_only=False)
+    state = load_tensors(checkpoint_path(experiment))
     with atomic_open(checkpoint_path(target)) as handle:
         torch.save({key: value for key, value in state.items() if "optimizer" not in key}, handle)
     shutil.copy2(spec_path(experiment), spec_path(target))
-    records = [json.loads(line) for line in log_path(experiment).read_text().splitlines() if line.strip()]
+    records = read_training_log(experiment)
     with atomic_open(log_path(target), "w") as handle:
         handle.writelines(json.dumps({key: record[key] for key in LOG_KEYS if key in record}) + "\n" for record in records)
 

@@ -8,9 +8,29 @@ from pathlib import Path
 
 import numpy as np
 
+from .option_types import checked_text
+from .shape_ids import ShapeIdError, check_shape_id
+
 
 class SplitError(ValueError):
     """A split file that cannot be read, with a one-line reason."""
+
+
+def split_name_problem(name) -> str | None:
+    """Why ``name`` cannot name a split (it becomes a file and a folder name), or None."""
+    if not isinstance(name, str) or not name or name.startswith(".") or any(c in name for c in "/\\\0"):
+        return "a split is named by a file name: not empty, no '/', '\\' or NUL, not beginning with '.'"
+    return None
+
+
+def check_split_name(name: str) -> str:
+    problem = split_name_problem(name)
+    if problem:
+        raise SplitError(f"invalid split name {name!r}: {problem}")
+    return name
+
+
+split_name_argument = checked_text(split_name_problem, "split name")  # argparse type= of --split
 
 
 def split_document(dataset: str, shape_ids: list[str]) -> dict:
@@ -53,6 +73,12 @@ def read_split(path: Path | str) -> dict:
     )
     if not valid:
         raise SplitError(f'{path}: expected {{"<dataset>": {{"<class>": ["<id>", ...]}}}}')
+    try:
+        for shape_class, ids in ((c, ids) for classes in document.values() for c, ids in classes.items()):
+            for name in ids:
+                check_shape_id(f"{shape_class}/{name}" if isinstance(name, str) else name, str(path))
+    except ShapeIdError as error:
+        raise SplitError(str(error)) from None
     return document
 
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.array_files import ArrayFileError, read_npz
+
 from .mesh_loading import MeshError, load_mesh
 from .normalization import Normalization
 from .sdf_samples import sample_surface
@@ -17,12 +19,14 @@ def read_surface(path: Path | str, count: int | None, rng: np.random.Generator |
     path = Path(path)
     if path.suffix.lower() == ".npz":
         try:
-            with np.load(path) as data:
-                points, normals = np.asarray(data["points"], np.float64), np.asarray(data["normals"], np.float64)
-        except (OSError, KeyError, ValueError) as error:
-            raise MeshError(path, f"not a point file with 'points' and 'normals' ({error})") from None
-        if len(points) == 0 or points.shape != normals.shape:
-            raise MeshError(path, "needs non-empty 'points' and 'normals' of the same shape")
+            arrays = read_npz(path, ("points", "normals"))
+        except ArrayFileError as error:
+            raise MeshError(path, f"{str(error).removeprefix(f'{path}: ')}; a point file holds 'points' and 'normals'") from None
+        points, normals = (np.asarray(arrays[name], np.float64) for name in ("points", "normals"))
+        if points.ndim != 2 or points.shape[1:] != (3,) or len(points) == 0 or points.shape != normals.shape:
+            raise MeshError(path, "needs non-empty N x 3 'points' and 'normals' of the same shape")
+        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+            raise MeshError(path, "'points' or 'normals' hold NaN or infinite values")
         if count is None or count >= len(points):
             return points, normals
         keep = rng.permutation(len(points))[:count]

@@ -109,7 +109,7 @@ def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path,
     assert "no surface found" in capsys.readouterr().err
     manifest = json.loads(ReconstructionLayout(out, "train").manifest.read_text())["shapes"]
     assert manifest[samples.shape_ids[1]]["status"] == "failed" and sum(r["status"] == "ok" for r in manifest.values()) == 3
-    assert main(["evaluate", str(out), "--split", "train"]) == 0
+    assert main(["evaluate", str(out), "--split", "train", "--no-images"]) == 1  # exit 1: a shape failed
     assert json.loads((out / "eval" / "metrics.json").read_text())["shapes_failed"] == 1
 
 

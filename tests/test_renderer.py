@@ -599,7 +599,7 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert main(["render", "--shape", "cc0/spott", "--frames", "1", "--resolution", "16", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean cc0/spot" in capsys.readouterr().err
     assert main(["render", "--shape", "cc0/spot", "--resolution", "2", "--out", str(tmp_path / "y")]) == 2
-    assert "resolution must be an integer" in capsys.readouterr().err
+    assert "argument --resolution: expected an integer >= 8" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("shape", "source", "experiment"), [("generated/box", "sdfrender.generated_shapes: box", []),

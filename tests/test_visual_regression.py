@@ -256,11 +256,11 @@ def test_sdfrender_regress_stores_compares_and_catches_perturbed_weights(tmp_pat
     command = ["regress", str(experiment), "--shapes", "cc0/spot", "--quiet"]
     assert main(command) == 0
     assert "stored references of 1 shapes" in capsys.readouterr().out
-    assert (experiment / "regress" / "references" / "cc0" / "spot" / "000_depth.exr").is_file()
+    assert len(load_render_set(experiment / "regress" / "references" / "cc0" / "spot").views) == 4
     assert main(command) == 0
     assert "1 of 1 shapes render as their references" in capsys.readouterr().out
 
-    state = torch.load(checkpoint_path(experiment), weights_only=False)
+    state = torch.load(checkpoint_path(experiment), weights_only=True)
     model, _, _ = load_trained(experiment)
     perturb_weights(model)
     state["model"] = model.state_dict()
