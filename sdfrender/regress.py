@@ -22,7 +22,7 @@ from .folder_lock import exclusive_folder
 from .image_metrics import view_metrics
 from .image_regression import SET_FILE, Comparison, RenderSet, RenderSetError, Tolerance, compare_render_sets, \
     load_render_set, save_render_set, write_diff_page
-from .shape_ids import shape_path
+from .shape_ids import check_shape_id, shape_path
 
 DEFAULT_RIG = "regression"
 
@@ -69,7 +69,7 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
             rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
     from tqdm import tqdm
 
-    from model.checkpoint import load_trained
+    from model.checkpoint import checkpoint_path, load_trained
     from model.field import ShapeField
 
     from .experiment_shapes import ShapeNotFound
@@ -85,6 +85,8 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
         raise ShapeNotFound(f"{experiment}: no training shape {unknown[0]!r} (regress renders training shapes)")
     root = experiment / "regress"
     selected = shapes or shape_ids
+    for shape_id in selected:  # before anything is rendered or written
+        check_shape_id(shape_id, str(checkpoint_path(experiment)))
     references = {} if update else _references(root, selected, neural_about(rig, evaluator))
     stored, comparisons, pages = [], [], {}
     with exclusive_folder(root, "regress"):

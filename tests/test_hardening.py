@@ -179,7 +179,9 @@ def test_a_crafted_checkpoints_shape_ids_never_reach_a_path(tmp_path, capsys):
     (victim / "keep.txt").write_text("keep")
     before = tree(tmp_path)
     assert main(["regress", str(experiment), "--quiet"]) == 2
-    one_error_line(capsys, "invalid shape id", "../../../../victim")
+    one_error_line(capsys, "latest.pt", "invalid shape id", "../../../../victim")
+    assert main(["regress", str(experiment), "--update", "--quiet"]) == 2
+    one_error_line(capsys, "latest.pt", "invalid shape id")
     assert tree(tmp_path) == before
 
 
