@@ -33,12 +33,12 @@ dr.set_thread_count(1)
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sdfrender.exact_winding_number import exact_winding_number  # noqa: E402
-from sdfrender.nearest_triangle import nearest_triangle_distance  # noqa: E402
-from sdfrender.mesh_sources import ShapeSource  # noqa: E402
-from sdfrender.prepare import load_normalized, prepare_shape  # noqa: E402
-from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
-from sdfrender.signed_distance import signed_distance, unsigned_distance, winding_number  # noqa: E402
+from sdfrender.data.exact_winding_number import exact_winding_number  # noqa: E402
+from sdfrender.data.nearest_triangle import nearest_triangle_distance  # noqa: E402
+from sdfrender.data.mesh_sources import ShapeSource  # noqa: E402
+from sdfrender.data.prepare import load_normalized, prepare_shape  # noqa: E402
+from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
+from sdfrender.data.signed_distance import signed_distance, unsigned_distance, winding_number  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
 DEFAULT_MESHES = [REPO / "scenes/meshes/cc0/spot.obj", REPO / "scenes/meshes/cc0/bob.obj"] + [

@@ -31,9 +31,9 @@ from model.field import ShapeField  # noqa: E402
 from model.fitting import FitSpec, fit_shape  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
 from model.samples import ShapeSamples  # noqa: E402
-from sdfrender.mesh_metrics import largest_vertex_gap  # noqa: E402
+from sdfrender.eval.mesh_metrics import largest_vertex_gap  # noqa: E402
 from model.field import default_precision  # noqa: E402
-from sdfrender.reconstruct import experiment_dataset  # noqa: E402
+from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 
 
 def main() -> None:

@@ -44,12 +44,12 @@ from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
 from model.grouped_inference import GroupedDecoder  # noqa: E402
-from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
-from sdfrender.render_backend import use_backend  # noqa: E402
-from sdfrender.rigs import load_rig, pixel_centre_rays  # noqa: E402
-from sdfrender.sdf_evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
-from sdfrender.render import frame_groups  # noqa: E402
-from sdfrender.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
+from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.rigs import load_rig, pixel_centre_rays  # noqa: E402
+from sdfrender.render.evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
+from sdfrender.render.turntable import frame_groups  # noqa: E402
+from sdfrender.render.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
 
 
 def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torch.Tensor,

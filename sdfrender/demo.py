@@ -2,7 +2,7 @@
 
 Steps, all into OUT (default ``out/demo``), each resumable:
 1. ``OUT/meshes``: the shipped CC0 meshes (Spot, Bob) and the generated
-   solids (:mod:`sdfrender.generated_shapes`): the shapes of the default model;
+   solids (:mod:`sdfrender.data.generated_shapes`): the shapes of the default model;
 2. ``OUT/data``: ``prepare`` of those meshes (all in split ``train``);
 3. ``OUT/experiment``: a copy of the shipped default (``scenes/default``),
    or with ``--retrain`` a model trained from scratch by the command that
@@ -18,8 +18,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from .rigs import SCENES
-from .shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
+from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT, SHIPPED_FILES
+from sdfrender.utils.resources import SCENES
 
 DEFAULT_SPEC = SHIPPED_EXPERIMENT / "default.json"
 
@@ -35,7 +35,7 @@ def train_precision() -> str:
 
 def demo_meshes(folder: Path) -> list[Path]:
     """The default model's shapes as mesh folders (class = folder name)."""
-    from .generated_shapes import write_generated_meshes
+    from sdfrender.data.generated_shapes import write_generated_meshes
 
     cc0 = folder / "cc0"
     cc0.mkdir(parents=True, exist_ok=True)
@@ -55,14 +55,15 @@ def install_shipped(experiment: Path) -> None:
 
 
 def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
-    from .evaluate import evaluate
-    from .folder_lock import exclusive_folder
-    from .prepare import PrepareConfig, PrepareError, prepare_dataset
-    from .reconstruct import record_dataset, reconstruct
-    from .render import DEFAULT_EVALUATOR
-    from .render_backend import use_backend
-    from .sdf_evaluators import resolve_evaluator
-    from .shipped_default import shipped_experiment
+    from sdfrender.data.prepare import PrepareConfig, PrepareError, prepare_dataset
+    from sdfrender.eval.evaluate import evaluate
+    from sdfrender.experiment.layout import record_dataset
+    from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.experiment.shipped_default import shipped_experiment
+    from sdfrender.render.backend import use_backend
+    from sdfrender.render.evaluators import resolve_evaluator
+    from sdfrender.render.turntable import DEFAULT_EVALUATOR
+    from sdfrender.utils.folder_lock import exclusive_folder
 
     use_backend("auto")
     out = Path(out)
@@ -87,8 +88,7 @@ def _retrain(experiment: Path, data: Path, progress: bool) -> None:
     """Train the default spec from scratch as the shipped model was made (resuming a run cut short)."""
     from model.spec import load_spec
     from model.training import TrainOptions
-
-    from .dataset_training import train_on_dataset
+    from sdfrender.experiment.training import train_on_dataset
 
     options = TrainOptions(precision=train_precision(), progress=progress,
                            resume=(experiment / "checkpoints" / "latest.pt").is_file())

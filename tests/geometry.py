@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sdfrender.mesh_loading import TriangleMesh
+from sdfrender.data.mesh_loading import TriangleMesh
 
 
 def brute_force_distance(points: np.ndarray, mesh: TriangleMesh) -> np.ndarray:

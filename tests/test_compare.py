@@ -8,7 +8,7 @@ import shutil
 
 from model.spec import SHIPPED_SPECS, load_spec
 from sdfrender.cli import main
-from sdfrender.compare import COLUMNS, variant_name
+from sdfrender.eval.compare import COLUMNS, variant_name
 
 
 def evaluated(root, spec_name, chamfer, split="test"):

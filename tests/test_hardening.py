@@ -20,13 +20,13 @@ import torch
 from model.checkpoint import CheckpointError, checkpoint_path, load_tensors, log_path, read_training_log
 from model.samples import SampleError, read_samples
 from model.training import train
-from sdfrender.atomic_io import stale_temporaries
+from sdfrender.utils.atomic_io import stale_temporaries
 from sdfrender.cli import main
-from sdfrender.folder_lock import FolderBusy, exclusive_folder
-from sdfrender.mesh_loading import MeshError, load_mesh
-from sdfrender.reconstruct import record_dataset
-from sdfrender.shape_ids import ShapeIdError, shape_path
-from sdfrender.shipped_default import SHIPPED_EXPERIMENT
+from sdfrender.utils.folder_lock import FolderBusy, exclusive_folder
+from sdfrender.data.mesh_loading import MeshError, load_mesh
+from sdfrender.experiment.layout import record_dataset
+from sdfrender.data.shape_ids import ShapeIdError, shape_path
+from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
 
 from .test_model_training import TINY_NETWORK, TINY_TRAINING, four_shapes, quiet, spec  # noqa: F401  (fixture)
 
@@ -303,7 +303,7 @@ INVALID_RIG_VALUES = {
 
 
 def test_every_rig_key_refuses_invalid_values_in_one_line_before_any_output(shipped_meshes, tmp_path, capsys):
-    from sdfrender.rigs import Rig
+    from sdfrender.render.rigs import Rig
 
     mesh = str(shipped_meshes / "cc0" / "spot.obj")
     rig_file, out = tmp_path / "rig.json", tmp_path / "out"
@@ -341,7 +341,7 @@ def test_a_second_writer_of_a_folder_is_refused(four_shapes, shipped_meshes, tmp
 
 
 def test_a_killed_writer_leaves_its_folder_free(tmp_path):
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from sdfrender.folder_lock import exclusive_folder\n"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from sdfrender.utils.folder_lock import exclusive_folder\n"
                                f"with exclusive_folder({str(tmp_path)!r}, 'train'):\n    print('held', flush=True); time.sleep(60)"],
                               stdout=subprocess.PIPE, text=True, cwd=REPO)
     assert holder.stdout.readline().strip() == "held"
@@ -373,7 +373,7 @@ def test_a_training_log_cut_short_mid_write_is_tolerated(four_shapes, tmp_path):
 
 
 def test_a_failing_evaluation_leaves_the_previous_complete_outputs(experiment, tmp_path, monkeypatch):
-    import sdfrender.evaluate
+    import sdfrender.eval.evaluate
 
     copy = shutil.copytree(experiment, tmp_path / "experiment")
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 0
@@ -383,7 +383,7 @@ def test_a_failing_evaluation_leaves_the_previous_complete_outputs(experiment, t
     def broken(*_):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(sdfrender.evaluate, "report_page", broken)
+    monkeypatch.setattr(sdfrender.eval.evaluate, "report_page", broken)
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2
     assert {name: (copy / "eval" / name).read_bytes() for name in outputs} == outputs
 
@@ -456,9 +456,9 @@ def test_a_finished_dataset_run_again_writes_nothing(four_shapes, tmp_path):  # 
 
 
 def fake_views(rig, field=None, gt_mesh=None, evaluator="torch"):
-    from sdfrender.image_regression import RenderSet
-    from sdfrender.regress import neural_about
-    from sdfrender.render_images import DepthNormals
+    from sdfrender.eval.image_regression import RenderSet
+    from sdfrender.eval.regress import neural_about
+    from sdfrender.render.depth_normals import DepthNormals
 
     depth = np.full((8, 8), 2.0, np.float32)
     normals = np.zeros((8, 8, 3), np.float32)
@@ -467,9 +467,9 @@ def fake_views(rig, field=None, gt_mesh=None, evaluator="torch"):
 
 
 def test_a_corrupt_reference_has_its_own_message_and_update_repairs_it(tmp_path, capsys, monkeypatch):
-    import sdfrender.regress
+    import sdfrender.eval.regress
 
-    monkeypatch.setattr(sdfrender.regress, "render_views", fake_views)
+    monkeypatch.setattr(sdfrender.eval.regress, "render_views", fake_views)
     experiment = copy_shipped(tmp_path / "experiment")
     command = ["regress", str(experiment), "--shapes", "cc0/spot", "--quiet"]
     assert main(command) == 0
@@ -488,8 +488,8 @@ def test_a_corrupt_reference_has_its_own_message_and_update_repairs_it(tmp_path,
 
 
 def test_replacing_a_render_set_never_leaves_the_folder_without_a_complete_one(tmp_path, monkeypatch):
-    import sdfrender.image_regression as image_regression
-    from sdfrender.image_regression import load_render_set, save_render_set
+    import sdfrender.eval.image_regression as image_regression
+    from sdfrender.eval.image_regression import load_render_set, save_render_set
 
     old, _ = fake_views(_Rig())
     new, _ = fake_views(_Rig())
@@ -592,7 +592,7 @@ def test_evaluate_fails_a_shape_whose_gt_mesh_is_missing_without_stopping(experi
 
 
 def test_report_links_of_ids_with_url_characters_are_encoded(tmp_path):
-    from sdfrender.report import write_report
+    from sdfrender.eval.report import write_report
 
     shape_id = "cls/a#1?b%"
     frame = tmp_path / "eval" / "renders" / "cls" / "a#1?b%" / "frames" / "000"
@@ -609,23 +609,23 @@ def test_report_links_of_ids_with_url_characters_are_encoded(tmp_path):
 
 
 def test_a_shape_that_fails_on_an_io_error_leaves_none_of_its_files(shipped_meshes, tmp_path, monkeypatch):
-    import sdfrender.prepare
-    from sdfrender.dataset_layout import DatasetLayout
-    from sdfrender.mesh_sources import ShapeSource
-    from sdfrender.sdf_samples import SamplingConfig
+    import sdfrender.data.prepare
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.data.mesh_sources import ShapeSource
+    from sdfrender.data.sdf_samples import SamplingConfig
 
     def full_disk(*_):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(sdfrender.prepare, "write_ply", full_disk)
+    monkeypatch.setattr(sdfrender.data.prepare, "write_ply", full_disk)
     shape = ShapeSource("cc0", "bob", shipped_meshes / "cc0" / "bob.obj")
-    record = sdfrender.prepare.prepare_shape(shape, tmp_path, SamplingConfig(samples=2000, surface_samples=100), 0)
+    record = sdfrender.data.prepare.prepare_shape(shape, tmp_path, SamplingConfig(samples=2000, surface_samples=100), 0)
     assert record["status"] == "failed" and "No space left" in record["error"]
     assert not any(path.exists() for path in DatasetLayout(tmp_path).shape_files("cc0/bob"))
 
 
 def test_reconstruct_removes_its_stale_temporaries_and_render_never_lists_them(experiment, tmp_path, capsys):
-    from sdfrender.experiment_shapes import reconstructed_ids
+    from sdfrender.experiment.shapes import reconstructed_ids
 
     copy = shutil.copytree(experiment, tmp_path / "experiment")
     stale = copy / "reconstructions" / "train" / "codes" / "demo" / "box.tmp-999.pt"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sdfrender.mesh_loading import MeshError, load_mesh
+from sdfrender.data.mesh_loading import MeshError, load_mesh
 
 BAD_MESHES = {
     "empty.obj": (b"", "empty file"),

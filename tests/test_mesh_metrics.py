@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from sdfrender.cli import main
-from sdfrender.mesh_metrics import METRIC_NAMES, mesh_metrics
+from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
 
 
 def plane(shift: float = 0.0, count: int = 100):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.meshing import extract_mesh
-from sdfrender.mesh_metrics import largest_vertex_gap, mesh_metrics
+from sdfrender.eval.mesh_metrics import largest_vertex_gap, mesh_metrics
 
 
 def sphere(radius=0.6, centre=(0.1, -0.05, 0.0)):
@@ -106,7 +106,7 @@ def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
     from model.checkpoint import load_trained
     from model.field import ShapeField
     from model.grouped_inference import GroupedDecoder
-    from sdfrender.shipped_default import shipped_experiment
+    from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 128
@@ -123,7 +123,7 @@ def test_bf16_meshing_gives_the_fp32_mesh_of_a_trained_model():
     does) places every vertex where fp32 meshing does; bf16 alone does not."""
     from model.checkpoint import load_trained
     from model.field import ShapeField
-    from sdfrender.shipped_default import shipped_experiment
+    from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 64

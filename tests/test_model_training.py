@@ -20,7 +20,7 @@ from model.samples import SampleError, ShapeSamples
 from model.spec import SpecError, load_spec, spec_from_dict
 from model.training import TrainingError, TrainOptions, train
 from sdfrender.cli import main
-from sdfrender.dataset_layout import DatasetLayout
+from sdfrender.data.dataset_layout import DatasetLayout
 
 TINY_NETWORK = {"latent_size": 16, "hidden": [64, 64, 64, 64], "latent_in": [2], "dropout": 0.0}
 TINY_TRAINING = {"epochs": 6, "scenes_per_batch": 2, "samples_per_scene": 1024, "lr_step_epochs": 100,

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sdfrender.mesh_loading import TriangleMesh
-from sdfrender.prepare import load_normalized
-from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
-from sdfrender.sdf_slice import colorize_sdf, slice_sdf
-from sdfrender.signed_distance import signed_distance
+from sdfrender.data.mesh_loading import TriangleMesh
+from sdfrender.data.prepare import load_normalized
+from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
+from sdfrender.data.sdf_slice import colorize_sdf, slice_sdf
+from sdfrender.data.signed_distance import signed_distance
 
 from .conftest import SHARED_DATA
 

@@ -15,11 +15,11 @@ import pytest
 import trimesh
 
 from sdfrender.cli import main
-from sdfrender.dataset_layout import DatasetLayout
-from sdfrender.mesh_loading import TriangleMesh
-from sdfrender.normalization import DEEPSDF_MARGIN
-from sdfrender.sdf_samples import SamplingConfig, sample_sdf_points
-from sdfrender.signed_distance import unsigned_distance
+from sdfrender.data.dataset_layout import DatasetLayout
+from sdfrender.data.mesh_loading import TriangleMesh
+from sdfrender.data.normalization import DEEPSDF_MARGIN
+from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
+from sdfrender.data.signed_distance import unsigned_distance
 
 from .geometry import icosphere
 from .test_mesh_loading import BAD_MESHES, write_bad_meshes
@@ -135,10 +135,10 @@ def test_resume_redoes_only_unfinished_shapes(shipped_meshes, tmp_path, capsys):
 
 
 def test_unusable_llvm_backend_stops_before_any_work(shipped_meshes, tmp_path, capsys, monkeypatch):
-    import sdfrender.doctor
+    import sdfrender.utils.llvm_backend
 
     problem = "Dr.Jit loaded libLLVM 15, which aborts on fmaximum; install libllvm19"
-    monkeypatch.setattr(sdfrender.doctor, "llvm_backend_problem", lambda: problem)
+    monkeypatch.setattr(sdfrender.utils.llvm_backend, "llvm_backend_problem", lambda: problem)
     out = tmp_path / "data"
     assert prepare(shipped_meshes, "--out", out) == 2
     assert capsys.readouterr().err.strip() == f"sdfrender prepare: error: {problem}"

@@ -12,16 +12,16 @@ import torch
 import trimesh
 
 import model.meshing
-import sdfrender.reconstruct
+import sdfrender.experiment.reconstruct
 from model.checkpoint import load_trained
 from model.fitting import FitSpec, fit_shape, surface_point_samples
 from model.network import SDFNetwork
 from model.spec import spec_from_dict
 from model.training import train
 from sdfrender.cli import main
-from sdfrender.mesh_metrics import METRIC_NAMES
-from sdfrender.normalization import Normalization
-from sdfrender.reconstruct import ReconstructionLayout, record_dataset
+from sdfrender.eval.mesh_metrics import METRIC_NAMES
+from sdfrender.data.normalization import Normalization
+from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
 
 from .test_model_training import four_shapes, quiet, spec  # noqa: F401  (fixture)
 
@@ -116,7 +116,7 @@ def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path,
 def test_evaluate_runs_reconstruct_with_its_defaults_when_a_split_has_none(trained, monkeypatch, capsys):
     experiment, _ = trained
     calls = []
-    monkeypatch.setattr(sdfrender.reconstruct, "reconstruct", lambda *args, **kwargs: calls.append(args) or {"shapes": {}})
+    monkeypatch.setattr(sdfrender.experiment.reconstruct, "reconstruct", lambda *args, **kwargs: calls.append(args) or {"shapes": {}})
     assert main(["evaluate", str(experiment), "--split", "test", "--quiet"]) == 2
     (split, data, source, resolution, fit), = [call[1:6] for call in calls]
     assert (split, data, source, resolution, fit.iterations, fit.samples) == ("test", None, "sdf", 256, 800, 8000)

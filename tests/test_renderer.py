@@ -14,10 +14,10 @@ mi = pytest.importorskip("mitsuba")
 from model.field import ShapeField  # noqa: E402
 from model.network import AutoDecoder  # noqa: E402
 from model.spec import NetworkSpec, resolve_spec  # noqa: E402
-from sdfrender.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
-from sdfrender.render_backend import use_backend  # noqa: E402
-from sdfrender.render_images import DepthNormals  # noqa: E402
-from sdfrender.rigs import Rig, RigError, load_rig, pixel_centre_rays  # noqa: E402
+from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.depth_normals import DepthNormals  # noqa: E402
+from sdfrender.render.rigs import Rig, RigError, load_rig, pixel_centre_rays  # noqa: E402
 
 CENTRE, RADIUS = (0.1, 0.05, -0.1), 0.5
 
@@ -35,7 +35,7 @@ def mitsuba_sphere(rig: Rig, frame: int) -> DepthNormals:
 
 
 def trace_view(evaluator, rig: Rig, frame: int, empty_space=None, **settings):
-    from sdfrender.sphere_tracer import TraceSettings, trace
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
 
     origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
     return trace(origins, directions, evaluator, (rig.resolution, rig.resolution), TraceSettings(**settings),
@@ -44,15 +44,15 @@ def trace_view(evaluator, rig: Rig, frame: int, empty_space=None, **settings):
 
 def analytic(shape: str):
     """The analytic test shape named "sphere" or "torus"."""
-    from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus
+    from sdfrender.render.evaluators import AnalyticSphere, AnalyticTorus
 
     return AnalyticSphere(RADIUS, CENTRE) if shape == "sphere" else AnalyticTorus()
 
 
 def exact_grid(sdf):
     """The empty-space grid of an analytic SDF, from its exact values."""
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import evaluate_numpy
+    from sdfrender.render.empty_space import EmptySpaceGrid
+    from sdfrender.render.evaluators import evaluate_numpy
 
     return EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(sdf, points))
 
@@ -83,7 +83,7 @@ def ray_cosines(rig: Rig, frame: int, normals: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("frame", [0, 5])
 def test_traced_analytic_sphere_matches_mitsuba_sphere(frame):
-    from sdfrender.sdf_evaluators import AnalyticSphere
+    from sdfrender.render.evaluators import AnalyticSphere
 
     rig = load_rig("turntable")
     truth = mitsuba_sphere(rig, frame)
@@ -98,8 +98,8 @@ def test_traced_analytic_sphere_matches_mitsuba_sphere(frame):
 
 
 def test_empty_space_grid_changes_nothing_but_the_cost():
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+    from sdfrender.render.empty_space import EmptySpaceGrid
+    from sdfrender.render.evaluators import AnalyticSphere, evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sphere = AnalyticSphere(RADIUS, CENTRE)
@@ -115,7 +115,7 @@ def test_empty_space_grid_changes_nothing_but_the_cost():
 def test_the_corner_bound_never_exceeds_the_free_space(shape):
     """Inside blocks that may hold surface the walk moves by max_c(0.9 f(c) - |p - c|), which for an
     exact SDF is at most the distance to the surface (a mix-up of the corners' order would break it)."""
-    from sdfrender.sdf_evaluators import evaluate_numpy
+    from sdfrender.render.evaluators import evaluate_numpy
 
     sdf = analytic(shape)
     points = np.random.default_rng(0).uniform(-1.0, 1.0, (200_000, 3)).astype(np.float32)
@@ -131,7 +131,7 @@ def test_the_corner_chords_stay_in_free_space(shape):
     never less than the ball around p, often more, and for an exact SDF every point on the way is
     outside the surface (a wrong sign of the ray's direction or of the offset from the corner would
     step into it)."""
-    from sdfrender.sdf_evaluators import evaluate_numpy
+    from sdfrender.render.evaluators import evaluate_numpy
 
     sdf = analytic(shape)
     grid = exact_grid(sdf)
@@ -153,7 +153,7 @@ def test_the_corner_chords_stay_in_free_space(shape):
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
 def test_corner_chords_for_rays_leaving_the_surface_change_nothing_but_the_cost(shape, monkeypatch):
     """Without chords (every ray walks by the ball around its point) the same image, from more evaluations."""
-    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.render.empty_space import EmptySpaceGrid
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = analytic(shape)
@@ -171,8 +171,8 @@ def test_a_grid_of_approximate_values_allows_for_their_measured_error():
     """Built from an SDF that overestimates the sphere's by 2e-3, with the exact one beside it, the grid
     measures that error on its corners and its corner bound stays within the true free space; without the
     exact SDF it trusts the values as they are and exceeds it."""
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+    from sdfrender.render.empty_space import EmptySpaceGrid
+    from sdfrender.render.evaluators import AnalyticSphere, evaluate_numpy
 
     sphere = AnalyticSphere(RADIUS, CENTRE)
 
@@ -202,7 +202,7 @@ def test_the_torch_evaluators_build_their_grids_in_bf16_only_where_the_cpu_compu
     import warnings
 
     import model.field
-    from sdfrender.sdf_evaluators import TorchEvaluator, make_evaluator
+    from sdfrender.render.evaluators import TorchEvaluator, make_evaluator
 
     field = random_field(resolve_spec("deepsdf-cpu").network)
     points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
@@ -226,8 +226,8 @@ def test_the_corner_bound_changes_nothing_but_the_cost(shape):
     """With the corner values hidden (zero: no bound) rays evaluate the SDF as soon as they reach a block
     that may hold surface; with them, the same image from fewer evaluations."""
     from model.meshing import surface_blocks
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import evaluate_numpy
+    from sdfrender.render.empty_space import EmptySpaceGrid
+    from sdfrender.render.evaluators import evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = analytic(shape)
@@ -245,7 +245,7 @@ def test_secant_steps_change_nothing_but_the_cost(shape):
 
     Depths agree to 1e-5 wherever a ray meets the surface at more than 3 degrees; on rays grazing it
     refinement stops at |f| < refine_tolerance, which leaves the depth uncertain by that over the cosine."""
-    from sdfrender.sphere_tracer import TraceSettings
+    from sdfrender.render.sphere_tracer import TraceSettings
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = analytic(shape)
@@ -265,7 +265,7 @@ def test_the_grid_interpolation_is_exact_for_a_linear_field():
     """The trilinear interpolation of corner values reproduces a linear field, so its value and its slope
     along any direction are the field's own, at any point of any block (a mix-up of axes or corners would
     break it)."""
-    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.render.empty_space import EmptySpaceGrid
 
     blocks, gradient, offset = 16, np.array([0.3, -0.7, 0.5]), 0.05
     axis = np.linspace(-1.0, 1.0, blocks + 1)
@@ -286,7 +286,7 @@ def test_grid_samples_where_rays_leave_the_walk_change_nothing_but_the_cost(shap
     slope too (no secant step from the ray's first sample either), the same image from more evaluations."""
     import drjit as dr
 
-    from sdfrender.empty_space import EmptySpaceGrid
+    from sdfrender.render.empty_space import EmptySpaceGrid
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = analytic(shape)
@@ -311,9 +311,9 @@ def test_a_jump_from_a_grid_sample_inside_the_surface_is_bracketed_again(monkeyp
     """A grid whose values exceed the SDF's lets the walk end just inside the surface, where the grid's
     value still says outside; the bracket from there holds no root, and the tracer refines
     [last sample, grid sample] instead. Without that, depth is off by millimetres."""
-    import sdfrender.sphere_tracer as sphere_tracer
-    from sdfrender.empty_space import EmptySpaceGrid
-    from sdfrender.sdf_evaluators import AnalyticSphere, evaluate_numpy
+    import sdfrender.render.sphere_tracer as sphere_tracer
+    from sdfrender.render.empty_space import EmptySpaceGrid
+    from sdfrender.render.evaluators import AnalyticSphere, evaluate_numpy
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     truth = mitsuba_sphere(rig, 2)
@@ -333,7 +333,7 @@ def test_refinement_brackets_curved_roots_within_its_steps():
     the tracer used before) leaves about half of them short of it."""
     import drjit as dr
 
-    from sdfrender.sphere_tracer import TraceSettings, refine_brackets
+    from sdfrender.render.sphere_tracer import TraceSettings, refine_brackets
 
     rng = np.random.default_rng(0)
     count = 20_000
@@ -364,7 +364,7 @@ def test_the_precise_band_widens_with_the_evaluators_measured_march_error():
     """Imprecise marching values are evaluated again below max(precise_band, band_over_error * march_error)."""
     import drjit as dr
 
-    from sdfrender.sdf_evaluators import AnalyticSphere
+    from sdfrender.render.evaluators import AnalyticSphere
 
     class ImpreciseSphere(AnalyticSphere):
         march_is_precise = False
@@ -393,7 +393,7 @@ def test_the_precise_band_widens_with_the_evaluators_measured_march_error():
 def test_the_tracer_runs_drjit_on_the_threads_the_evaluator_asks_for_and_restores_them():
     import drjit as dr
 
-    from sdfrender.sdf_evaluators import AnalyticSphere, TorchEvaluator
+    from sdfrender.render.evaluators import AnalyticSphere, TorchEvaluator
 
     class CountingThreads(AnalyticSphere):
         drjit_threads = 1
@@ -418,9 +418,9 @@ def test_the_tracer_runs_drjit_on_the_threads_the_evaluator_asks_for_and_restore
 
 WALK_OUTSIDE_ITS_CELL = """
 import numpy as np, mitsuba as mi
-from sdfrender.render_backend import use_backend
+from sdfrender.render.backend import use_backend
 use_backend()
-from sdfrender.empty_space import EmptySpaceGrid
+from sdfrender.render.empty_space import EmptySpaceGrid
 occupied = np.zeros((8, 8, 8), bool)
 occupied[6, 4, 4] = occupied[1, 4, 4] = True  # so the outermost cells beside them have clearance 1
 grid = EmptySpaceGrid(occupied, np.zeros((9, 9, 9)), 0)  # zero at the corners: no bound to move by
@@ -474,7 +474,7 @@ def random_field(network: NetworkSpec, seed: int = 0) -> ShapeField:
 def test_coopvec_network_equals_the_torch_module_and_its_gradient(variant):
     import drjit as dr
 
-    from sdfrender.sdf_evaluators import CoopVecEvaluator
+    from sdfrender.render.evaluators import CoopVecEvaluator
 
     field = random_field(small_spec(**VARIANTS[variant]))
     points = np.random.default_rng(1).uniform(-1, 1, (2000, 3)).astype(np.float32)
@@ -490,7 +490,7 @@ def test_coopvec_network_equals_the_torch_module_and_its_gradient(variant):
 
 
 def test_coopvec_network_at_cpu_size_equals_torch():
-    from sdfrender.sdf_evaluators import CoopVecEvaluator, evaluate_numpy
+    from sdfrender.render.evaluators import CoopVecEvaluator, evaluate_numpy
 
     field = random_field(resolve_spec("deepsdf-cpu").network)
     points = np.random.default_rng(2).uniform(-1, 1, (3000, 3)).astype(np.float32)
@@ -498,7 +498,7 @@ def test_coopvec_network_at_cpu_size_equals_torch():
 
 
 def test_a_field_that_is_never_hit_gives_empty_images_and_a_warning(tmp_path):
-    from sdfrender.render import render_turntable
+    from sdfrender.render.turntable import render_turntable
 
     field = random_field(small_spec())
     with torch.no_grad():
@@ -516,10 +516,10 @@ def test_a_field_that_is_never_hit_gives_empty_images_and_a_warning(tmp_path):
 def test_the_minimum_step_is_at_most_half_a_pixel_at_the_shape(monkeypatch):
     """The shipped rigs keep the default steps up to 256^2; finer renders take finer steps, and the
     renderer traces with them."""
-    import sdfrender.sphere_tracer
-    from sdfrender.render import ShapeRenderer
-    from sdfrender.sdf_evaluators import AnalyticSphere
-    from sdfrender.sphere_tracer import TraceSettings
+    import sdfrender.render.sphere_tracer
+    from sdfrender.render.turntable import ShapeRenderer
+    from sdfrender.render.evaluators import AnalyticSphere
+    from sdfrender.render.sphere_tracer import TraceSettings
 
     default = TraceSettings()
     for name in ("turntable", "evaluation", "regression"):
@@ -531,8 +531,8 @@ def test_the_minimum_step_is_at_most_half_a_pixel_at_the_shape(monkeypatch):
     assert finer.max_secant_step / finer.min_step == pytest.approx(default.max_secant_step / default.min_step)
     assert finer.max_steps * finer.min_step >= default.max_steps * default.min_step
     traced = []
-    trace_views = sdfrender.sphere_tracer.trace_views
-    monkeypatch.setattr(sdfrender.sphere_tracer, "trace_views",
+    trace_views = sdfrender.render.sphere_tracer.trace_views
+    monkeypatch.setattr(sdfrender.render.sphere_tracer, "trace_views",
                         lambda rays, evaluator, resolution, settings, **kwargs: traced.append(settings) or
                         trace_views(rays, evaluator, resolution, settings, **kwargs))
     ShapeRenderer(rig.with_overrides(resolution=64), evaluator=AnalyticSphere(0.5)).view(0)
@@ -587,7 +587,7 @@ def test_image_metrics_on_known_cases():
 
 def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknown_shape(tmp_path, capsys, shipped_meshes):
     from sdfrender.cli import main
-    from sdfrender.image_files import read_exr
+    from sdfrender.render.image_files import read_exr
 
     out = tmp_path / "spot"
     assert main(["render", "--mesh", str(shipped_meshes / "cc0" / "spot.obj"), "--frames", "2", "--resolution", "32",
@@ -602,12 +602,12 @@ def test_render_command_renders_a_mesh_alone_and_names_near_matches_of_an_unknow
     assert "argument --resolution: expected an integer >= 8" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("shape", "source", "experiment"), [("generated/box", "sdfrender.generated_shapes: box", []),
+@pytest.mark.parametrize(("shape", "source", "experiment"), [("generated/box", "sdfrender.data.generated_shapes: box", []),
                                                             ("cc0/bob", "bob.obj", ["--experiment", "scenes/default"])])
 def test_rendering_a_shape_of_the_shipped_default_renders_its_gt_beside_it(tmp_path, capsys, monkeypatch, shape, source, experiment):
     """The shipped default records no dataset; its shapes' GT comes from the meshes it was prepared from."""
     from sdfrender.cli import main
-    from sdfrender.shipped_default import SHIPPED_EXPERIMENT
+    from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
 
     monkeypatch.chdir(SHIPPED_EXPERIMENT.parents[1])  # where scenes/default names it
     assert main(["render", "--shape", shape, *experiment, "--frames", "1", "--resolution", "32", "--out", str(tmp_path),
@@ -623,35 +623,36 @@ def test_the_commands_print_python_warnings_on_one_line(tmp_path, capsys, monkey
     import warnings
 
     import sdfrender.cli
+    import sdfrender.cli.render
 
     def warns(args):
         warnings.warn("the SDF has no surface inside the unit sphere", stacklevel=2)
         return 0
 
-    monkeypatch.setattr(sdfrender.cli, "render_command", warns)
+    monkeypatch.setattr(sdfrender.cli.render, "run", warns)
     assert sdfrender.cli.main(["render", "--mesh", "spot.obj", "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().err == "warning: the SDF has no surface inside the unit sphere\n"
     assert warnings.showwarning is warnings._showwarning_orig  # restored
 
 
 def test_doctor_says_which_evaluator_auto_stands_for(monkeypatch):
-    import sdfrender.sdf_evaluators
+    import sdfrender.render.evaluators
 
-    from sdfrender.doctor import bf16_check
+    from sdfrender.render.doctor import bf16_check
 
     for amx, evaluator in ((True, "torch-bf16"), (False, "torch")):
-        monkeypatch.setattr(sdfrender.sdf_evaluators, "has_amx", lambda amx=amx: amx)
+        monkeypatch.setattr(sdfrender.render.evaluators, "has_amx", lambda amx=amx: amx)
         check = bf16_check()
         assert check.ok and check.detail.endswith(f"render --evaluator auto is {evaluator}")
 
 
 @pytest.mark.parametrize(("amx", "expected"), [(True, "torch-bf16"), (False, "torch")])
 def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, amx, expected):
-    import sdfrender.sdf_evaluators
+    import sdfrender.render.evaluators
 
-    from sdfrender.sdf_evaluators import resolve_evaluator
+    from sdfrender.render.evaluators import resolve_evaluator
 
-    monkeypatch.setattr(sdfrender.sdf_evaluators, "has_amx", lambda: amx)
+    monkeypatch.setattr(sdfrender.render.evaluators, "has_amx", lambda: amx)
     assert resolve_evaluator("auto") == expected
     assert resolve_evaluator("coopvec") == "coopvec"
 
@@ -661,19 +662,19 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
     neither prepared nor written again; another field and GT into the same folder render every frame
     again, fewer frames remove the others' images, a frame with a file missing, a frame record that lists
     no files and an unusable render.json are rendered again."""
-    import sdfrender.render
-    from sdfrender.experiment_shapes import load_shape
-    from sdfrender.shipped_default import shipped_experiment
+    import sdfrender.render.turntable
+    from sdfrender.experiment.shapes import load_shape
+    from sdfrender.experiment.shipped_default import shipped_experiment
 
     bob, spot = (load_shape(shipped_experiment(), shape) for shape in ("cc0/bob", "cc0/spot"))
     six = load_rig("turntable").with_overrides(frames=6, resolution=32)
-    monkeypatch.setattr(sdfrender.render, "FRAMES_PER_TRACE", 4)  # two groups, so a render can stop between them
+    monkeypatch.setattr(sdfrender.render.turntable, "FRAMES_PER_TRACE", 4)  # two groups, so a render can stop between them
 
     def render(out, shape, rig=six):
-        return sdfrender.render.render_turntable(rig, out, shape.field, shape.gt_mesh, "torch", label="cc0/bob",
+        return sdfrender.render.turntable.render_turntable(rig, out, shape.field, shape.gt_mesh, "torch", label="cc0/bob",
                                                  progress=False)
 
-    traced, views = [], sdfrender.render.ShapeRenderer.views
+    traced, views = [], sdfrender.render.turntable.ShapeRenderer.views
 
     def counted(renderer, frames):
         traced.append(frames)
@@ -685,7 +686,7 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
         return counted(renderer, frames)
 
     whole = render(tmp_path / "whole", bob)
-    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", interrupted_after_a_group)
+    monkeypatch.setattr(sdfrender.render.turntable.ShapeRenderer, "views", interrupted_after_a_group)
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
         render(out, bob)
@@ -694,7 +695,7 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
     written = {path: path.stat().st_mtime_ns for path in (out / "frames").rglob("*.*")}
 
     traced.clear()
-    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", counted)
+    monkeypatch.setattr(sdfrender.render.turntable.ShapeRenderer, "views", counted)
     resumed = render(out, bob)
     assert traced == [[4, 5]] and resumed["complete"]
     assert all(path.stat().st_mtime_ns == mtime for path, mtime in written.items())
@@ -702,7 +703,7 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
     assert resumed["empty_space_grid"]["sdf_evaluations"] == whole["empty_space_grid"]["sdf_evaluations"]
 
     with monkeypatch.context() as no_renderer:  # a finished render builds and writes nothing
-        no_renderer.setattr(sdfrender.render, "ShapeRenderer", None)
+        no_renderer.setattr(sdfrender.render.turntable, "ShapeRenderer", None)
         stamps = {path: path.stat().st_mtime_ns for path in out.rglob("*.*")}
         assert render(out, bob) == resumed
         assert {path: path.stat().st_mtime_ns for path in out.rglob("*.*")} == stamps
@@ -733,46 +734,46 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
 
     import model
     import sdfrender
-    import sdfrender.render
+    import sdfrender.render.turntable
 
     packages = []
     for package in (Path(sdfrender.__file__).parent, Path(model.__file__).parent):
         packages.append(shutil.copytree(package, tmp_path / package.name, ignore=shutil.ignore_patterns("__pycache__")))
     copies = tuple(packages)
-    assert sdfrender.render.source_digest(copies) == sdfrender.render.source_digest()
-    tracer = tmp_path / "sdfrender" / "sphere_tracer.py"
+    assert sdfrender.render.turntable.source_digest(copies) == sdfrender.render.turntable.source_digest()
+    tracer = tmp_path / "sdfrender" / "render" / "sphere_tracer.py"
     tracer.write_text(tracer.read_text().replace("step_factor: float = 0.9", "step_factor: float = 0.8"))
-    assert sdfrender.render.source_digest(copies) != sdfrender.render.source_digest()
+    assert sdfrender.render.turntable.source_digest(copies) != sdfrender.render.turntable.source_digest()
 
     rig = load_rig("turntable").with_overrides(frames=2, resolution=16)
-    fingerprint = sdfrender.render.render_fingerprint(rig, None, None, "torch", "label", False)
-    changed = sdfrender.render.source_digest(copies)
-    monkeypatch.setattr(sdfrender.render, "source_digest", lambda: changed)
-    assert sdfrender.render.render_fingerprint(rig, None, None, "torch", "label", False) != fingerprint
+    fingerprint = sdfrender.render.turntable.render_fingerprint(rig, None, None, "torch", "label", False)
+    changed = sdfrender.render.turntable.source_digest(copies)
+    monkeypatch.setattr(sdfrender.render.turntable, "source_digest", lambda: changed)
+    assert sdfrender.render.turntable.render_fingerprint(rig, None, None, "torch", "label", False) != fingerprint
 
 
 def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monkeypatch):
-    import sdfrender.render
-    import sdfrender.sphere_tracer
-    from sdfrender.experiment_shapes import load_shape
-    from sdfrender.render import frame_groups
-    from sdfrender.shipped_default import shipped_experiment
+    import sdfrender.render.turntable
+    import sdfrender.render.sphere_tracer
+    from sdfrender.experiment.shapes import load_shape
+    from sdfrender.render.turntable import frame_groups
+    from sdfrender.experiment.shipped_default import shipped_experiment
 
     assert frame_groups(list(range(6)), 1024**2) == [[0, 1, 2, 3], [4, 5]]  # the wavefront's rays run out
     assert frame_groups(list(range(30)), 32**2) == [list(range(24)), list(range(24, 30))] == frame_groups(list(range(30)), 256**2)
     assert frame_groups([0, 1, 2], 2048**2) == [[0], [1], [2]] == frame_groups([0, 1, 2], 4096**2)
-    traced, views = [], sdfrender.render.ShapeRenderer.views
-    monkeypatch.setattr(sdfrender.render.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
-    monkeypatch.setattr(sdfrender.sphere_tracer, "WAVEFRONT_RAYS", 2 * 32**2)
+    traced, views = [], sdfrender.render.turntable.ShapeRenderer.views
+    monkeypatch.setattr(sdfrender.render.turntable.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
+    monkeypatch.setattr(sdfrender.render.sphere_tracer, "WAVEFRONT_RAYS", 2 * 32**2)
     bob = load_shape(shipped_experiment(), "cc0/bob")
     rig = load_rig("turntable").with_overrides(frames=3, resolution=32)
-    sdfrender.render.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
+    sdfrender.render.turntable.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
     assert traced == [[0, 1], [2]]
 
 
 def test_a_trace_counts_where_its_evaluations_go():
-    from sdfrender.sdf_evaluators import AnalyticSphere
-    from sdfrender.sphere_tracer import TraceSettings, trace
+    from sdfrender.render.evaluators import AnalyticSphere
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
 
     use_backend("cpu")
     rig = load_rig("turntable").with_overrides(resolution=64)
@@ -790,16 +791,16 @@ def test_a_trace_counts_where_its_evaluations_go():
 def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, monkeypatch, shipped_meshes):
     import imageio.v3 as iio
 
-    import sdfrender.render
+    import sdfrender.render.turntable
     from sdfrender.cli import main
 
-    monkeypatch.setattr(sdfrender.render, "GIF_PANEL_SIZE", 16)
+    monkeypatch.setattr(sdfrender.render.turntable, "GIF_PANEL_SIZE", 16)
     out = tmp_path / "spot"
     assert main(["render", "--mesh", str(shipped_meshes / "cc0" / "spot.obj"), "--frames", "2", "--resolution", "40",
                  "--out", str(out), "--quiet"]) == 0
     shaded = iio.imread(out / "frames" / "001" / "gt_shaded.png")[..., :3].astype(float)
     assert shaded.shape == (40, 40, 3)  # the frame's own images keep the rig's resolution
-    reduced = sdfrender.render.turntable_frame(out / "frames" / "001")
+    reduced = sdfrender.render.turntable.turntable_frame(out / "frames" / "001")
     assert reduced.shape == (13, 13, 3)  # 40 / 3, the least whole factor that fits in 16
     assert np.abs(reduced - shaded[:39, :39].reshape(13, 3, 13, 3, 3).mean(axis=(1, 3))).max() <= 0.5
     assert iio.imread(out / "turntable.gif", index=None).shape[:3] == (2, 13, 13)
@@ -808,9 +809,9 @@ def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, monkeypatch, sh
 def test_views_beyond_a_wavefront_are_traced_in_tiles_of_rows_with_the_same_images(monkeypatch):
     import drjit as dr
 
-    import sdfrender.sphere_tracer
-    from sdfrender.sdf_evaluators import AnalyticTorus
-    from sdfrender.sphere_tracer import TraceSettings, trace, trace_views
+    import sdfrender.render.sphere_tracer
+    from sdfrender.render.evaluators import AnalyticTorus
+    from sdfrender.render.sphere_tracer import TraceSettings, trace, trace_views
 
     use_backend("cpu")
     rig = load_rig("turntable").with_overrides(resolution=32)
@@ -818,8 +819,8 @@ def test_views_beyond_a_wavefront_are_traced_in_tiles_of_rows_with_the_same_imag
     settings = TraceSettings().for_pixels(rig.pixel_footprint())
     whole, whole_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
     traced = []
-    monkeypatch.setattr(sdfrender.sphere_tracer, "WAVEFRONT_RAYS", 10 * 32)  # tiles of 10 rows, one across the views
-    monkeypatch.setattr(sdfrender.sphere_tracer, "trace", lambda origins, *args: traced.append(dr.width(origins)) or trace(origins, *args))
+    monkeypatch.setattr(sdfrender.render.sphere_tracer, "WAVEFRONT_RAYS", 10 * 32)  # tiles of 10 rows, one across the views
+    monkeypatch.setattr(sdfrender.render.sphere_tracer, "trace", lambda origins, *args: traced.append(dr.width(origins)) or trace(origins, *args))
     tiled, tiled_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
     assert traced == [320] * 6 + [4 * 32]
     assert tiled_evaluations == whole_evaluations

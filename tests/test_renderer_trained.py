@@ -10,13 +10,13 @@ mi = pytest.importorskip("mitsuba")
 from model.checkpoint import load_trained  # noqa: E402
 from model.field import ShapeField  # noqa: E402
 from model.meshing import extract_mesh  # noqa: E402
-from sdfrender.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
-from sdfrender.mesh_render import mesh_scene, render_mesh  # noqa: E402
-from sdfrender.render import ShapeRenderer  # noqa: E402
-from sdfrender.render_backend import use_backend  # noqa: E402
-from sdfrender.rigs import load_rig  # noqa: E402
-from sdfrender.sdf_evaluators import EVALUATORS  # noqa: E402
-from sdfrender.shipped_default import shipped_experiment  # noqa: E402
+from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.rigs import load_rig  # noqa: E402
+from sdfrender.render.evaluators import EVALUATORS  # noqa: E402
+from sdfrender.experiment.shipped_default import shipped_experiment  # noqa: E402
 from tests.test_renderer import ray_cosines  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)
@@ -62,8 +62,8 @@ def test_every_evaluator_gives_the_same_images(renders, name):
 def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
     import torch
 
-    from sdfrender.sdf_evaluators import make_evaluator
-    from sdfrender.sphere_tracer import TraceSettings
+    from sdfrender.render.evaluators import make_evaluator
+    from sdfrender.render.sphere_tracer import TraceSettings
 
     assert make_evaluator("torch", spot).march_error == 0.0
     evaluator = make_evaluator("torch-bf16", spot)
@@ -96,9 +96,9 @@ def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot
 
 
 def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, monkeypatch):
-    import sdfrender.sphere_tracer
+    import sdfrender.render.sphere_tracer
 
-    monkeypatch.setattr(sdfrender.sphere_tracer, "NORMAL_BATCH", 1000)  # a frame's hits in several passes
+    monkeypatch.setattr(sdfrender.render.sphere_tracer, "NORMAL_BATCH", 1000)  # a frame's hits in several passes
     batched = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch").views(list(FRAMES))
     assert all(alone.hit.sum() > 3 * 1000 for alone in renders["torch"])
     assert_batch_composition_moves_rounding_only(renders["torch"], batched)

@@ -25,12 +25,14 @@ import numpy as np
 import pytest
 import torch
 
-from sdfrender.image_regression import Tolerance, compare_render_sets, load_render_set, save_render_set, write_diff_page
-from sdfrender.regress import render_views
-from sdfrender.render_backend import use_backend
-from sdfrender.rigs import Rig, load_rig
-from sdfrender.sdf_evaluators import AnalyticSphere, AnalyticTorus
-from sdfrender.shipped_default import SHIPPED_EXPERIMENT
+from sdfrender.eval.image_regression import (
+    Tolerance, compare_render_sets, load_render_set, save_render_set, write_diff_page,
+)
+from sdfrender.eval.regress import render_views
+from sdfrender.render.backend import use_backend
+from sdfrender.render.rigs import Rig, load_rig
+from sdfrender.render.evaluators import AnalyticSphere, AnalyticTorus
+from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
 
 REFERENCES = Path(__file__).parent / "references"
 PE_MODEL = REFERENCES / "pe_model"
@@ -43,8 +45,8 @@ COOPVEC_RIG = dataclasses.replace(RIG, frames=2)  # the Dr.Jit-native evaluator 
 @pytest.fixture(scope="module")
 def gt_meshes(tmp_path_factory, shipped_meshes):
     """The shipped CC0 meshes normalized as prepare does, as PLY files for Mitsuba."""
-    from sdfrender.atomic_io import write_ply
-    from sdfrender.prepare import load_normalized
+    from sdfrender.utils.atomic_io import write_ply
+    from sdfrender.data.prepare import load_normalized
 
     folder = tmp_path_factory.mktemp("gt")
     for name in ("spot", "bob"):
@@ -147,8 +149,8 @@ def test_one_thread_renders_what_two_threads_render(renders):
 
 
 def test_mitsuba_scalar_and_llvm_variants_agree_on_gt(renders, gt_meshes):
-    from sdfrender.mesh_render import render_mesh_in_variant
-    from sdfrender.image_regression import RenderSet
+    from sdfrender.render.mesh_render import render_mesh_in_variant
+    from sdfrender.eval.image_regression import RenderSet
 
     scalar = RenderSet([render_mesh_in_variant(gt_meshes / "spot.ply", RIG.sensor_dict(frame), "scalar_rgb")
                         for frame in range(RIG.frames)])
