@@ -46,7 +46,7 @@ from model.meshing import extract_mesh  # noqa: E402
 from model.grouped_inference import GroupedDecoder  # noqa: E402
 from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render.backend import use_backend  # noqa: E402
-from sdfrender.render.rigs import load_rig, pixel_centre_rays  # noqa: E402
+from sdfrender.render.rigs import load_rig  # noqa: E402
 from sdfrender.render.evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
 from sdfrender.render.turntable import frame_groups  # noqa: E402
 from sdfrender.render.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
@@ -123,8 +123,9 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     size = f"{len(network.hidden)}x{max(network.hidden)}, latent {network.latent_size}"
     print(f"\n{experiment} ({size}), shape {shape_ids[0]}, {frames} frames at {rig.resolution}^2")
     pixels = rig.resolution**2
-    turntable = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in range(rig.frames)]
-    views = [(rig.sensor_dict(frame), *turntable[frame]) for frame in (index * rig.frames // frames for index in range(frames))]
+    cameras = [rig.camera(frame) for frame in range(rig.frames)]
+    turntable = [camera.rays for camera in cameras]
+    views = [(cameras[frame], *turntable[frame]) for frame in (index * rig.frames // frames for index in range(frames))]
 
     near_surface = np.random.default_rng(0).uniform(-1, 1, (200000, 3)).astype(np.float32)
     fp32 = field.for_inference(torch.float32)
@@ -185,7 +186,7 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
         print(f"{label:<34}{ms_together:>10.0f}{together / pixels / rig.frames:>10.2f}{baseline / ms_together:>12.2f}x"
               f"   (the single frames' mean: {1000 * np.mean(seconds):.0f} ms, {np.mean(seconds) * 1000 / ms_together:.2f}x)")
         print(stage_line(stages))
-        if getattr(evaluator, "march_error", 0.0):
+        if evaluator.march_error:
             print(f"  bf16 error measured by the evaluator: {evaluator.march_error:.2e}, "
                   f"precise band {TraceSettings().precise_band_of(evaluator):.2e}")
         print(f"  + empty-space grid once per shape: {1000 * grid_seconds:.0f} ms ({grid.evaluations / pixels:.2f} evals/px of one frame); "
@@ -197,9 +198,9 @@ def bench_experiment(experiment: Path, rig, frames: int, evaluators: list[str]) 
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
     render_mesh(shape, views[0][0])
     seconds = []
-    for sensor_dict, _, _ in views:
+    for camera, _, _ in views:
         start = time.perf_counter()
-        render_mesh(shape, sensor_dict)
+        render_mesh(shape, camera)
         seconds.append(time.perf_counter() - start)
     print(f"{'Mitsuba GT (MC mesh, ' + str(len(mesh.faces)) + ' faces)':<34}{median_ms(seconds):>10.0f}")
 

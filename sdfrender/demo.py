@@ -6,7 +6,7 @@ Steps, all into OUT (default ``out/demo``), each resumable:
 2. ``OUT/data``: ``prepare`` of those meshes (all in split ``train``);
 3. ``OUT/experiment``: a copy of the shipped default (``scenes/default``),
    or with ``--retrain`` a model trained from scratch by the command that
-   made the shipped one (see README);
+   made the shipped one (docs/commands.md, 'sdfrender demo');
 4. ``reconstruct --input learned``: the meshes of the model's own codes;
 5. ``evaluate``: mesh metrics, renders over the ``evaluation`` rig (the
    turntables: GT, neural and error maps) and image metrics, in

@@ -1,4 +1,4 @@
-"""Reference geometry for tests: brute-force point-triangle distances, simple meshes."""
+"""Reference geometry for tests: brute-force point-triangle distances, simple meshes, ray angles."""
 
 from __future__ import annotations
 
@@ -49,3 +49,8 @@ def icosphere(radius: float = 0.5, subdivisions: int = 4, centre=(0.0, 0.0, 0.0)
 
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
     return TriangleMesh(np.asarray(sphere.vertices) + np.asarray(centre), np.asarray(sphere.faces, dtype=np.int64))
+
+
+def ray_cosines(rig, frame: int, normals: np.ndarray) -> np.ndarray:
+    """|cos| between each pixel-centre ray of the rig's frame and the (H, W, 3) normals there."""
+    return np.abs((normals * rig.camera(frame).directions()).sum(-1))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.paths import REPO
 RANK = {"utils": 0, "data": 1, "render": 2, "experiment": 2, "eval": 3, "demo": 4, "cli": 5, "__main__": 6}
 
 

@@ -18,7 +18,7 @@ def add_parser(commands) -> None:
         description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
         "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
         "EXP/eval/renders/ and reused by later runs), written to EXP/eval/metrics.json, metrics.csv and report.html. "
-        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: README, 'Metric conventions'.",
+        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: docs/metrics.md.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", type=split_name_argument,

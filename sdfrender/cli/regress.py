@@ -16,7 +16,7 @@ def add_parser(commands) -> None:
         description="Render the experiment's training shapes over the 'regression' rig and compare depth and normal "
         "images with the references in EXP/regress/references/ (stored on first use or with --update). Exits 1 "
         "when a shape changed, with a diff page per changed shape in EXP/regress/changes/<id>/index.html. "
-        "Comparison and tolerances: README, 'Visual regression'.",
+        "Comparison and tolerances: docs/visual-regression.md.",
     )
     guard.add_argument("experiment", type=Path, help="experiment folder made by train")
     guard.add_argument("--update", action="store_true", help="replace the references with this run's renders "

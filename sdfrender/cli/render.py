@@ -19,7 +19,7 @@ def add_parser(commands) -> None:
         description="Per frame: depth and normal EXRs, PNG previews and error maps of the neural SDF and the "
         "ground-truth mesh seen through the same pixel-centre rays; a turntable GIF; render.json with timings "
         "and image metrics. Resumable: a rerun with the same arguments keeps the frames already rendered. "
-        "See README, 'sdfrender render'.",
+        "See docs/commands.md, 'sdfrender render'.",
     )
     renderer.add_argument("--shape", type=shape_id_argument,
                           help="shape id <class>/<id>: a training or reconstructed shape of the experiment")

@@ -18,7 +18,7 @@ def add_parser(commands) -> None:
         description="Train an auto-decoder with DeepSDF's recipe. Under torchrun "
         "(torchrun --nproc_per_node N -m sdfrender train ...) the work is split across processes.",
     )
-    trainer.add_argument("--spec", required=True, help="spec file, or a shipped spec name (e.g. deepsdf-cpu; see README)")
+    trainer.add_argument("--spec", required=True, help="spec file, or a shipped spec name (e.g. deepsdf-cpu; README, 'Commands')")
     trainer.add_argument("--data", type=Path, required=True, help="dataset folder made by prepare")
     trainer.add_argument("--out", type=Path, required=True, help="experiment folder to write")
     trainer.add_argument("--split", default="train", type=split_name_argument,

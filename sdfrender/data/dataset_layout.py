@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sdfrender.data.shape_ids import shape_path
-from sdfrender.data.splits import check_split_name
+from sdfrender.data.splits import SplitError, check_split_name, read_split, split_shape_ids
 
 MANIFEST_NAME = "prepare.json"
 
@@ -38,8 +38,6 @@ class DatasetLayout:
 
     def split_shapes(self, name: str) -> list[str]:
         """Shape ids of a split, in a stable order; an unknown split is an error listing the known ones."""
-        from sdfrender.data.splits import SplitError, read_split, split_shape_ids
-
         if not self.root.is_dir():
             raise SplitError(f"{self.root}: no such dataset folder")
         if not self.split(name).is_file():

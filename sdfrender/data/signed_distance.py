@@ -1,6 +1,6 @@
 """Signed distances to triangle meshes that need not be closed.
 
-Method (documented in the README, "How signs are computed"):
+Method (documented in docs/signs.md):
 
 1. **Orientation.** Faces are made consistently wound inside every
    edge-connected patch (breadth-first search, ``igl.bfs_orient``), then each

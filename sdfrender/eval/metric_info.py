@@ -1,4 +1,4 @@
-"""Units and directions of every metric ``evaluate`` reports, for tables and plots (conventions: README, 'Metric conventions')."""
+"""Units and directions of every metric ``evaluate`` reports, for tables and plots (conventions: docs/metrics.md)."""
 
 from __future__ import annotations
 

@@ -33,11 +33,13 @@ import drjit as dr
 import numpy as np
 import torch
 
+from sdfrender.render.sphere_tracer import SDFEvaluator
+
 EVALUATORS = ("coopvec", "torch", "torch-bf16")
-AUTO = "auto"  # torch-bf16 where the CPU has AMX, else torch (the faster on each: README, Benchmarks)
+AUTO = "auto"  # torch-bf16 where the CPU has AMX, else torch (the faster on each: docs/benchmarks.md)
 
 
-class AnalyticSphere:
+class AnalyticSphere(SDFEvaluator):
     """The exact SDF of a sphere, for testing the tracer against Mitsuba's own sphere."""
 
     name = "analytic-sphere"
@@ -52,7 +54,7 @@ class AnalyticSphere:
         return dr.norm(points - mi.Vector3f(*self.centre)) - self.radius
 
 
-class AnalyticTorus:
+class AnalyticTorus(SDFEvaluator):
     """The exact SDF of a torus around the y axis (tube radius ``minor``), for regression tests."""
 
     name = "analytic-torus"
@@ -68,7 +70,7 @@ class AnalyticTorus:
         return dr.norm(mi.Vector2f(ring, points.y)) - self.minor
 
 
-class TorchEvaluator:
+class TorchEvaluator(SDFEvaluator):
     """A :class:`model.field.ShapeField` evaluated by torch in chunks; marching in fp32 or bf16.
 
     It evaluates inference copies of the field (weight norm folded; a bf16
@@ -127,7 +129,7 @@ class TorchEvaluator:
         return mi.Float(values)
 
 
-class CoopVecEvaluator:
+class CoopVecEvaluator(SDFEvaluator):
     """The network in Dr.Jit cooperative vectors: an inference-layout copy for marching and
     refinement, a training-layout copy for the reverse-mode normal pass."""
 
@@ -181,19 +183,20 @@ def make_evaluator(name: str, field, portable: bool = False):
 
         if not bf16_units():
             warnings.warn("torch-bf16: this CPU has no native bf16 (AVX-512 BF16 or AMX), so torch emulates it, "
-                          "several times slower than the torch evaluator (README, Benchmarks)", stacklevel=2)
+                          "several times slower than the torch evaluator (docs/benchmarks.md)", stacklevel=2)
         return TorchEvaluator(field, march_precision="bf16")
     raise ValueError(f"unknown evaluator {name!r} (choose from {', '.join(EVALUATORS)})")
 
 
-def prepare_for_tracing(evaluator):
+def prepare_for_tracing(evaluator: SDFEvaluator):
     """The :class:`~sdfrender.render.empty_space.EmptySpaceGrid` of an evaluator's field: from its ``grid_sdfs``
     where it has them (the torch evaluators), else from its marching values."""
     from sdfrender.render.empty_space import EmptySpaceGrid
 
-    if not hasattr(evaluator, "grid_sdfs"):
+    sdfs = evaluator.grid_sdfs()
+    if sdfs is None:
         return EmptySpaceGrid.from_sdf(lambda points: evaluate_numpy(evaluator, points, precise=False))
-    sdf, precise = evaluator.grid_sdfs()
+    sdf, precise = sdfs
     return EmptySpaceGrid.from_sdf(sdf, precise_sdf=precise)
 
 

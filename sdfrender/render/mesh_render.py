@@ -39,10 +39,10 @@ def mesh_scene(mesh: Path | tuple[np.ndarray, np.ndarray], smooth_normals: bool 
     return shape
 
 
-def render_mesh(shape, sensor_dict: dict) -> DepthNormals:
-    """Depth and camera-facing normals of ``shape`` (from :func:`mesh_scene`) through one sensor."""
-    image, sensor = _aov_image(shape, sensor_dict)
-    return _camera_facing(image, sensor)
+def render_mesh(shape, camera) -> DepthNormals:
+    """Depth and camera-facing normals of ``shape`` (from :func:`mesh_scene`) seen by a
+    :class:`~sdfrender.render.rigs.Camera`."""
+    return _camera_facing(_aov_image(shape, camera.sensor_dict), camera.directions())
 
 
 def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_normals: bool = False) -> DepthNormals:
@@ -50,17 +50,20 @@ def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_n
     the LLVM one); the current variant is restored afterwards."""
     import mitsuba as mi
 
+    from sdfrender.render.rigs import pixel_centre_rays
+
     previous = mi.variant()
     mi.set_variant(variant)
     try:
-        image, _ = _aov_image(mesh_scene(mesh, smooth_normals), sensor_dict)
+        image = _aov_image(mesh_scene(mesh, smooth_normals), sensor_dict)
     finally:
         mi.set_variant(previous)
-    return _camera_facing(image, mi.load_dict(sensor_dict))  # the same sensor in the current variant
+    _, directions = pixel_centre_rays(mi.load_dict(sensor_dict))  # the same sensor in the current variant
+    return _camera_facing(image, np.array(directions, dtype=np.float32).T.reshape(image.shape[:2] + (3,)))
 
 
-def _aov_image(shape, sensor_dict: dict):
-    """The aov integrator's (depth, normal) image and the scene's sensor."""
+def _aov_image(shape, sensor_dict: dict) -> np.ndarray:
+    """The aov integrator's (depth, normal) image through the sensor."""
     import mitsuba as mi
 
     scene = mi.load_dict({
@@ -69,17 +72,14 @@ def _aov_image(shape, sensor_dict: dict):
         "sensor": sensor_dict,
         "shape": shape,
     })
-    return np.array(mi.render(scene, spp=1), dtype=np.float32), scene.sensors()[0]
+    return np.array(mi.render(scene, spp=1), dtype=np.float32)
 
 
-def _camera_facing(image: np.ndarray, sensor) -> DepthNormals:
-    """Depth and normals from an aov image, normals flipped to face ``sensor``'s camera (0 on a miss)."""
-    from sdfrender.render.rigs import pixel_centre_rays
-
+def _camera_facing(image: np.ndarray, directions: np.ndarray) -> DepthNormals:
+    """Depth and normals from an aov image, normals flipped to face the camera whose pixel-centre rays
+    have ``directions`` (H, W, 3) (0 on a miss)."""
     depth, normals = image[..., 0], image[..., 1:4]
     hit = depth > 0
-    _, directions = pixel_centre_rays(sensor)
-    directions = np.array(directions, dtype=np.float32).T.reshape(normals.shape)
     facing = np.where(np.sum(normals * directions, axis=-1, keepdims=True) > 0, -1.0, 1.0)
     normals = np.where(hit[..., None], normals * facing, 0.0).astype(np.float32)
     return DepthNormals(np.where(hit, depth, 0.0).astype(np.float32), normals)

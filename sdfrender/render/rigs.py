@@ -11,10 +11,13 @@ starting on the sensor's near plane.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+
+import numpy as np
 
 from sdfrender.utils.resources import SCENES
 
@@ -98,10 +101,43 @@ class Rig:
                      "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         }
 
+    def camera(self, frame: int) -> "Camera":
+        """Frame ``frame``'s view: its sensor and pixel-centre rays, each made once."""
+        return Camera(self, frame)
+
     def to_dict(self) -> dict:
         record = asdict(self)
         record["elevation_deg"] = list(self.elevation_deg)
         return record
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One frame of a rig: the Mitsuba sensor that neural and GT images share, and its pixel-centre rays,
+    each made on first use and kept."""
+
+    rig: Rig
+    frame: int
+
+    @property
+    def sensor_dict(self) -> dict:
+        return self.rig.sensor_dict(self.frame)
+
+    @functools.cached_property
+    def sensor(self):
+        import mitsuba as mi
+
+        return mi.load_dict(self.sensor_dict)
+
+    @functools.cached_property
+    def rays(self):
+        """(origins, directions): Dr.Jit ``Vector3f`` of the rays through every pixel centre, row-major."""
+        return pixel_centre_rays(self.sensor)
+
+    def directions(self):
+        """The rays' directions as an (H, W, 3) float32 array."""
+        size = self.rig.resolution
+        return np.array(self.rays[1], dtype=np.float32).T.reshape(size, size, 3)
 
 
 def shipped_rigs() -> list[str]:

@@ -81,6 +81,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import drjit as dr
 import numpy as np
@@ -92,6 +93,25 @@ NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (half of 4 f
 # rays traced in one wavefront at most (4 frames of 1024^2): its memory grows with its rays, about 660 bytes
 # a ray for the paper-size DeepSDF (a 4-frame trace at 1024^2 peaked at 2.9 GB; bench/HISTORY.md)
 WAVEFRONT_RAYS = 4 * 1024**2
+
+
+class SDFEvaluator(Protocol):
+    """What the tracer needs of an SDF evaluator, and nothing more. Every evaluator derives from this
+    protocol and takes the defaults it does not override."""
+
+    name: str
+    march_is_precise: bool = True     # marching values are precise: none is evaluated again near the surface
+    march_error: float = 0.0          # the largest error of a marching value near the surface, as measured
+    drjit_threads: int | None = None  # Dr.Jit's threads while tracing (None: all; torch evaluators leave the cores to torch)
+
+    def __call__(self, points, precise: bool = True):
+        """The SDF at Dr.Jit ``Vector3f`` points as a ``Float``, differentiable with respect to the points
+        (``dr.backward`` gives the normals); ``precise=False`` is the marching value, which may be cheaper."""
+
+    def grid_sdfs(self):
+        """``(sdf, precise_sdf)``: numpy functions the empty-space grid is built from, ``precise_sdf`` None
+        where ``sdf`` is precise; or None, and the grid is built from the marching values."""
+        return None
 
 
 @dataclass(frozen=True)
@@ -107,7 +127,7 @@ class TraceSettings:
     refine_tolerance: float = 2e-5  # refinement stops where |f| is below this; a Newton step finishes
     # (tight enough that evaluators of different marching precision end at the same points)
     precise_band: float = 1e-3  # imprecise (bf16) marching values below this are evaluated again precisely; the
-    # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (README)
+    # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (docs/tracer.md)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
 
     def for_pixels(self, footprint: float) -> "TraceSettings":
@@ -121,9 +141,9 @@ class TraceSettings:
         return replace(self, min_step=min_step, max_secant_step=self.max_secant_step / finer,
                        max_steps=math.ceil(self.max_steps * finer))
 
-    def precise_band_of(self, evaluator) -> float:
+    def precise_band_of(self, evaluator: SDFEvaluator) -> float:
         """The band below which ``evaluator``'s marching values are evaluated again precisely."""
-        return max(self.precise_band, self.band_over_error * getattr(evaluator, "march_error", 0.0))
+        return max(self.precise_band, self.band_over_error * evaluator.march_error)
 
 
 @dataclass
@@ -134,14 +154,14 @@ class TraceResult:
     stages: dict[str, int]     # where they went, and the rays that hit or missed (:func:`_stage_counts`)
 
 
-def trace(origins, directions, evaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
+def trace(origins, directions, evaluator: SDFEvaluator, resolution: tuple[int, int], settings: TraceSettings = TraceSettings(),
           empty_space=None) -> TraceResult:
     """Trace rays (Dr.Jit Vector3f, row-major pixels) through ``evaluator``; return images of (height, width).
 
     ``empty_space``: an optional :class:`~sdfrender.render.empty_space.EmptySpaceGrid` of the same shape.
     Dr.Jit runs on at most ``evaluator.drjit_threads`` threads meanwhile, where the evaluator says so."""
     threads = dr.thread_count()
-    dr.set_thread_count(min(threads, getattr(evaluator, "drjit_threads", threads)))
+    dr.set_thread_count(min(threads, evaluator.drjit_threads or threads))
     try:
         return _trace(origins, directions, evaluator, resolution, settings, empty_space)
     finally:

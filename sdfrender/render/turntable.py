@@ -114,26 +114,23 @@ class ShapeRenderer:
         """The given frames, their neural images traced together in one wavefront: the last few rays
         of every frame then share the network's calls (small calls run far below its large-batch
         speed). Each view's neural seconds and evaluations are the group's, shared equally."""
-        import mitsuba as mi
-
         from sdfrender.render.mesh_render import render_mesh
-        from sdfrender.render.rigs import pixel_centre_rays
         from sdfrender.render.sphere_tracer import TraceSettings, trace_views
 
-        sensor_dicts = [self.rig.sensor_dict(frame) for frame in frames]
-        rays = [pixel_centre_rays(mi.load_dict(sensor_dict)) for sensor_dict in sensor_dicts]
+        cameras = [self.rig.camera(frame) for frame in frames]
         size = self.rig.resolution
         neural, evaluations, start = [None] * len(frames), 0, time.perf_counter()
         if self.evaluator is not None:
             settings = TraceSettings().for_pixels(self.rig.pixel_footprint())
-            neural, evaluations = trace_views(rays, self.evaluator, (size, size), settings, empty_space=self.grid)
+            neural, evaluations = trace_views([camera.rays for camera in cameras], self.evaluator, (size, size), settings,
+                                              empty_space=self.grid)
         neural_seconds = time.perf_counter() - start
         views = []
-        for sensor_dict, (_, directions), image in zip(sensor_dicts, rays, neural):
+        for camera, image in zip(cameras, neural):
             gt_start = time.perf_counter()
-            gt = render_mesh(self.gt_shape, sensor_dict) if self.gt_shape is not None else None
-            views.append(ViewRender(image, gt, np.array(directions, np.float32).T.reshape(size, size, 3),
-                                    neural_seconds / len(frames), time.perf_counter() - gt_start, evaluations // len(frames)))
+            gt = render_mesh(self.gt_shape, camera) if self.gt_shape is not None else None
+            views.append(ViewRender(image, gt, camera.directions(), neural_seconds / len(frames),
+                                    time.perf_counter() - gt_start, evaluations // len(frames)))
         return views
 
 

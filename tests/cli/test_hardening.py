@@ -27,10 +27,10 @@ from sdfrender.data.mesh_loading import MeshError, load_mesh
 from sdfrender.experiment.layout import record_dataset
 from sdfrender.data.shape_ids import ShapeIdError, shape_path
 from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+from tests.paths import REPO
 
-from .test_model_training import TINY_NETWORK, TINY_TRAINING, four_shapes, quiet, spec  # noqa: F401  (fixture)
+from tests.tiny_models import TINY_NETWORK, TINY_TRAINING, quiet, spec
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 class RunsCode:
@@ -65,7 +65,7 @@ def copy_shipped(target: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def experiment(four_shapes, tmp_path_factory):  # noqa: F811
+def experiment(four_shapes, tmp_path_factory):
     """A tiny trained experiment of the four shapes with the meshes of its learned codes (split train)."""
     samples, layout = four_shapes
     folder = tmp_path_factory.mktemp("hardened") / "experiment"
@@ -152,7 +152,7 @@ def test_ids_that_could_leave_their_folder_are_refused(tmp_path, bad):
         shape_path(tmp_path, bad, ".npz")
 
 
-def test_a_traversing_id_in_a_split_file_is_refused_before_anything_is_read_or_written(four_shapes, tmp_path, capsys):  # noqa: F811
+def test_a_traversing_id_in_a_split_file_is_refused_before_anything_is_read_or_written(four_shapes, tmp_path, capsys):
     _, layout = four_shapes
     data = tmp_path / "data"
     shutil.copytree(layout.root, data)
@@ -324,7 +324,7 @@ def test_every_rig_key_refuses_invalid_values_in_one_line_before_any_output(ship
 # 5. One writer per output folder
 
 
-def test_a_second_writer_of_a_folder_is_refused(four_shapes, shipped_meshes, tmp_path, capsys):  # noqa: F811
+def test_a_second_writer_of_a_folder_is_refused(four_shapes, shipped_meshes, tmp_path, capsys):
     _, layout = four_shapes
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 1}}))
@@ -357,7 +357,7 @@ def test_a_killed_writer_leaves_its_folder_free(tmp_path):
 # 6. A cut-short training log
 
 
-def test_a_training_log_cut_short_mid_write_is_tolerated(four_shapes, tmp_path):  # noqa: F811
+def test_a_training_log_cut_short_mid_write_is_tolerated(four_shapes, tmp_path):
     samples, _ = four_shapes
     train(spec(), samples, tmp_path, quiet(stop_after_epoch=2))
     with open(log_path(tmp_path), "a") as log:
@@ -441,7 +441,7 @@ def test_an_output_folder_that_cannot_be_made_is_one_line(shipped_meshes, tmp_pa
     one_error_line(capsys, str(blocker / "render"))
 
 
-def test_a_finished_dataset_run_again_writes_nothing(four_shapes, tmp_path):  # noqa: F811
+def test_a_finished_dataset_run_again_writes_nothing(four_shapes, tmp_path):
     _, layout = four_shapes
     data = shutil.copytree(layout.root, tmp_path / "data")
     sources = [record["source"] for record in json.loads((data / "prepare.json").read_text())["shapes"].values()]
@@ -576,7 +576,7 @@ def test_evaluate_fails_a_shape_whose_files_are_missing_and_exits_1(experiment, 
     assert "0 shapes scored, 4 failed" in capsys.readouterr().out
 
 
-def test_evaluate_fails_a_shape_whose_gt_mesh_is_missing_without_stopping(experiment, four_shapes, tmp_path, capsys):  # noqa: F811
+def test_evaluate_fails_a_shape_whose_gt_mesh_is_missing_without_stopping(experiment, four_shapes, tmp_path, capsys):
     _, layout = four_shapes
     data = shutil.copytree(layout.root, tmp_path / "data")
     (data / "meshes" / "demo" / "box.ply").unlink()
@@ -644,7 +644,7 @@ def test_a_missing_or_foreign_dataset_folder_is_named_as_such(tmp_path, capsys):
     one_error_line(capsys, "not a dataset", "sdfrender prepare")
 
 
-def test_a_truncated_checkpoint_says_how_to_start_over(four_shapes, tmp_path, capsys):  # noqa: F811
+def test_a_truncated_checkpoint_says_how_to_start_over(four_shapes, tmp_path, capsys):
     _, layout = four_shapes
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps({"network": TINY_NETWORK, "training": {**TINY_TRAINING, "epochs": 1}}))
@@ -657,7 +657,7 @@ def test_a_truncated_checkpoint_says_how_to_start_over(four_shapes, tmp_path, ca
         one_error_line(capsys, "unreadable checkpoint", "delete it to train from scratch")
 
 
-def test_ctrl_c_in_train_says_to_resume(four_shapes, tmp_path, capsys, monkeypatch):  # noqa: F811
+def test_ctrl_c_in_train_says_to_resume(four_shapes, tmp_path, capsys, monkeypatch):
     import model.training
 
     def interrupted(*_):

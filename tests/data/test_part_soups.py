@@ -8,8 +8,6 @@ a cross-section (written to tests/artifacts/slices/ for every checked shape).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -19,10 +17,10 @@ from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.data.sdf_slice import colorize_sdf, slice_sdf
 from sdfrender.data.signed_distance import signed_distance
 
-from .conftest import SHARED_DATA
+from tests.paths import REPO, SHARED_DATA
 
 CLASSES = ["airplane", "chair", "lamp", "table"]
-SLICES = Path(__file__).parent / "artifacts" / "slices"
+SLICES = REPO / "tests" / "artifacts" / "slices"
 
 
 def class_meshes(count: int | None) -> list[str]:

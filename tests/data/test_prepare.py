@@ -21,8 +21,8 @@ from sdfrender.data.normalization import DEEPSDF_MARGIN
 from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.data.signed_distance import unsigned_distance
 
-from .geometry import icosphere
-from .test_mesh_loading import BAD_MESHES, write_bad_meshes
+from tests.bad_meshes import BAD_MESHES, write_bad_meshes
+from tests.geometry import icosphere
 
 SMALL = ["--samples", "20000", "--surface-samples", "2000", "--quiet"]
 SHAPES = ["cc0/bob", "cc0/spot"]

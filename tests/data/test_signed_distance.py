@@ -17,7 +17,7 @@ from sdfrender.data.signed_distance import (
 from sdfrender.data.morton_order import MORTON_BITS, morton_code
 from sdfrender.data.nearest_triangle import nearest_triangle_distance
 
-from .geometry import brute_force_distance, icosphere
+from tests.geometry import brute_force_distance, icosphere
 
 WATERTIGHT = [
     "single/bunny.off", "single/spot.obj", "single/armadillo.off", "single/cow.obj", "single/fandisk.obj",

@@ -23,13 +23,13 @@ from sdfrender.eval.mesh_metrics import METRIC_NAMES
 from sdfrender.data.normalization import Normalization
 from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
 
-from .test_model_training import four_shapes, quiet, spec  # noqa: F401  (fixture)
+from tests.tiny_models import quiet, spec
 
 FAST = ["--iterations", "40", "--resolution", "32", "--quiet", "--split", "train"]
 
 
 @pytest.fixture(scope="module")
-def trained(four_shapes, tmp_path_factory):  # noqa: F811
+def trained(four_shapes, tmp_path_factory):
     samples, layout = four_shapes
     experiment = tmp_path_factory.mktemp("experiment")
     train(spec(training={"epochs": 60}), samples, experiment, quiet())
@@ -82,7 +82,7 @@ def copy_trained(experiment, destination):
     return destination
 
 
-def test_reconstruct_from_points_and_in_the_original_frame(trained, four_shapes, tmp_path):  # noqa: F811
+def test_reconstruct_from_points_and_in_the_original_frame(trained, four_shapes, tmp_path):
     experiment, samples = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     assert main(["reconstruct", str(copy), *FAST, "--input", "points", "--original-frame"]) == 0

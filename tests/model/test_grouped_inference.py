@@ -8,7 +8,7 @@ import torch
 from model.field import ShapeField
 from model import grouped_inference
 from model.grouped_inference import GroupedDecoder, morton_order
-from tests.test_model_networks import VARIANTS, build
+from tests.tiny_models import VARIANTS, build
 
 
 def grouped_and_whole(variant: str, hidden=(128,) * 4) -> tuple[ShapeField, ShapeField]:

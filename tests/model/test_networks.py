@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -13,31 +12,7 @@ from model.encoding import PositionalEncoding
 from model.field import BF16_BATCH_MULTIPLE, ShapeField
 from model.network import AutoDecoder
 from model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
-
-SMALL = NetworkSpec(latent_size=32, hidden=(64,) * 4, latent_in=(2,), dropout=0.0, attention_tokens=4,
-                    attention_width=32, attention_heads=2, local_hidden=16)
-VARIANTS = {
-    "deepsdf": {},
-    "self": {"attention": "self"},
-    "cross_coords": {"attention": "cross_coords"},
-    "cross_latent": {"attention": "cross_latent"},
-    "single_token": {"attention": "single_token"},
-    "pe": {"positional_frequencies": 3},
-    "self_pe": {"attention": "self", "positional_frequencies": 3},
-    "local": {"local_codes": True, "positional_frequencies": 3},
-    "local_self_pe": {"attention": "self", "positional_frequencies": 3, "local_codes": True},
-}
-
-
-def build(variant: str, shapes: int = 3, **changes) -> AutoDecoder:
-    torch.manual_seed(0)
-    spec = dataclasses.replace(SMALL, **VARIANTS[variant], **changes)
-    model = AutoDecoder.build(spec, TrainingSpec(), shapes)
-    if spec.local_codes:  # give the zero-initialised output layer something to do
-        with torch.no_grad():
-            model.codes.w2.normal_(0, 0.1)
-    return model
-
+from tests.tiny_models import VARIANTS, build
 
 NEEDS_FUSED_LINEAR = pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None,
                                         reason="torch without oneDNN's fused linear")

@@ -12,46 +12,14 @@ import sys
 import numpy as np
 import pytest
 import torch
-import trimesh
 
 from model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
 from model.network import SDFNetwork
 from model.samples import SampleError, ShapeSamples
 from model.spec import SpecError, load_spec, spec_from_dict
-from model.training import TrainingError, TrainOptions, train
+from model.training import TrainingError, train
 from sdfrender.cli import main
-from sdfrender.data.dataset_layout import DatasetLayout
-
-TINY_NETWORK = {"latent_size": 16, "hidden": [64, 64, 64, 64], "latent_in": [2], "dropout": 0.0}
-TINY_TRAINING = {"epochs": 6, "scenes_per_batch": 2, "samples_per_scene": 1024, "lr_step_epochs": 100,
-                 "checkpoint_every": 2, "network_lr": 1e-3, "codes_lr": 1e-3}
-
-
-@pytest.fixture(scope="module")
-def four_shapes(shipped_meshes, tmp_path_factory):
-    """A dataset of Spot, Bob, a capsule and a box, 20k samples each."""
-    root = tmp_path_factory.mktemp("four")
-    meshes = root / "in" / "demo"
-    meshes.mkdir(parents=True)
-    for name in ("spot", "bob"):
-        shutil.copy(shipped_meshes / "cc0" / f"{name}.obj", meshes / f"{name}.obj")
-    trimesh.creation.capsule(height=1.0, radius=0.4).export(meshes / "capsule.obj")
-    trimesh.creation.box(extents=(1.0, 0.6, 0.3)).export(meshes / "box.obj")
-    args = ["prepare", str(meshes), "--out", str(root / "data"), "--samples", "20000", "--surface-samples", "1000",
-            "--test-fraction", "0", "--quiet"]
-    assert main(args) == 0
-    layout = DatasetLayout(root / "data")
-    ids = layout.split_shapes("train")
-    return ShapeSamples.load(ids, [layout.samples(i) for i in ids]), layout
-
-
-def spec(network=None, training=None):
-    return spec_from_dict({"network": {**TINY_NETWORK, **(network or {})}, "training": {**TINY_TRAINING, **(training or {})}})
-
-
-def quiet(**options) -> TrainOptions:
-    return TrainOptions(device="cpu", progress=False, **options)
-
+from tests.tiny_models import TINY_NETWORK, TINY_TRAINING, quiet, spec
 
 def test_short_run_lowers_the_loss_clearly(four_shapes, tmp_path):
     samples, _ = four_shapes

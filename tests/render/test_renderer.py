@@ -17,7 +17,8 @@ from model.spec import NetworkSpec, resolve_spec  # noqa: E402
 from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
 from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender.render.depth_normals import DepthNormals  # noqa: E402
-from sdfrender.render.rigs import Rig, RigError, load_rig, pixel_centre_rays  # noqa: E402
+from sdfrender.render.rigs import Rig, RigError, load_rig  # noqa: E402
+from tests.geometry import ray_cosines  # noqa: E402
 
 CENTRE, RADIUS = (0.1, 0.05, -0.1), 0.5
 
@@ -37,7 +38,7 @@ def mitsuba_sphere(rig: Rig, frame: int) -> DepthNormals:
 def trace_view(evaluator, rig: Rig, frame: int, empty_space=None, **settings):
     from sdfrender.render.sphere_tracer import TraceSettings, trace
 
-    origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
+    origins, directions = rig.camera(frame).rays
     return trace(origins, directions, evaluator, (rig.resolution, rig.resolution), TraceSettings(**settings),
                  empty_space=empty_space)
 
@@ -73,12 +74,6 @@ def random_directions(rng, count: int) -> np.ndarray:
     """(count, 3) float32 unit vectors, uniform over the sphere."""
     directions = rng.normal(size=(count, 3))
     return (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(np.float32)
-
-
-def ray_cosines(rig: Rig, frame: int, normals: np.ndarray) -> np.ndarray:
-    """|cos| between each pixel-centre ray of the rig's frame and the (H, W, 3) normals there."""
-    _, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame)))
-    return np.abs((normals * np.array(directions).T.reshape(normals.shape)).sum(-1))
 
 
 @pytest.mark.parametrize("frame", [0, 5])
@@ -777,7 +772,7 @@ def test_a_trace_counts_where_its_evaluations_go():
 
     use_backend("cpu")
     rig = load_rig("turntable").with_overrides(resolution=64)
-    origins, directions = pixel_centre_rays(mi.load_dict(rig.sensor_dict(0)))
+    origins, directions = rig.camera(0).rays
     result = trace(origins, directions, AnalyticSphere(), (64, 64), TraceSettings().for_pixels(rig.pixel_footprint()))
     stages, hits = result.stages, int((result.image.depth > 0).sum())
     assert stages["rays that hit"] == hits > 0
@@ -815,7 +810,7 @@ def test_views_beyond_a_wavefront_are_traced_in_tiles_of_rows_with_the_same_imag
 
     use_backend("cpu")
     rig = load_rig("turntable").with_overrides(resolution=32)
-    rays = [pixel_centre_rays(mi.load_dict(rig.sensor_dict(frame))) for frame in (0, 1)]
+    rays = [rig.camera(frame).rays for frame in (0, 1)]
     settings = TraceSettings().for_pixels(rig.pixel_footprint())
     whole, whole_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
     traced = []

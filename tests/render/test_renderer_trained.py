@@ -17,7 +17,7 @@ from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender.render.rigs import load_rig  # noqa: E402
 from sdfrender.render.evaluators import EVALUATORS  # noqa: E402
 from sdfrender.experiment.shipped_default import shipped_experiment  # noqa: E402
-from tests.test_renderer import ray_cosines  # noqa: E402
+from tests.geometry import ray_cosines  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)
 
@@ -41,7 +41,7 @@ def test_traced_network_matches_mitsuba_render_of_its_own_marching_cubes_mesh(sp
     shape = mesh_scene((mesh.vertices, mesh.faces), smooth_normals=True)
     rig = load_rig("turntable")
     for frame, traced in zip(FRAMES, renders["torch"]):
-        metrics = view_metrics(traced, render_mesh(shape, rig.sensor_dict(frame)))
+        metrics = view_metrics(traced, render_mesh(shape, rig.camera(frame)))
         assert metrics["silhouette_iou"] >= 0.99, metrics
         assert metrics["normal_angle_mean_deg"] < 3.0, metrics
         assert metrics["depth_abs_mean"] < 2e-3, metrics

@@ -6,7 +6,7 @@ positional-encoding model (tests/references/pe_model, trained on the shipped
 meshes by the command in tests/references/README.md); Mitsuba's GT render of
 Spot. A change writes reference, result and amplified differences with an
 HTML page into tests/artifacts/regression/<case>/ and prints its path.
-``pytest tests/test_visual_regression.py --update-references`` rewrites the
+``pytest tests/render/test_visual_regression.py --update-references`` rewrites the
 references and prints what changed; nothing else writes them.
 
 Mutation tests prove that real changes are caught: 1% weight noise, a lost
@@ -33,10 +33,11 @@ from sdfrender.render.backend import use_backend
 from sdfrender.render.rigs import Rig, load_rig
 from sdfrender.render.evaluators import AnalyticSphere, AnalyticTorus
 from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+from tests.paths import REPO
 
-REFERENCES = Path(__file__).parent / "references"
+REFERENCES = REPO / "tests" / "references"
 PE_MODEL = REFERENCES / "pe_model"
-DIFFS = Path(__file__).parent / "artifacts" / "regression"
+DIFFS = REPO / "tests" / "artifacts" / "regression"
 TOLERANCE = Tolerance()  # repeated runs and 1 or 2 threads give identical images on one CPU (every measure 0)
 RIG = load_rig("regression")
 COOPVEC_RIG = dataclasses.replace(RIG, frames=2)  # the Dr.Jit-native evaluator is slow on the CPU: two views
@@ -111,7 +112,7 @@ def check(case: str, result, reference_path: Path | None = None, diffs: Path = D
     """The comparison with the stored reference, and its diff page when it changed."""
     reference_path = reference_path or reference_folder(case)
     if not reference_path.is_dir():
-        pytest.fail(f"{reference_path}: no reference; run 'pytest tests/test_visual_regression.py --update-references'")
+        pytest.fail(f"{reference_path}: no reference; run 'pytest tests/render/test_visual_regression.py --update-references'")
     reference = load_render_set(reference_path)
     comparison = compare_render_sets(case, reference, result, TOLERANCE)
     page = None if comparison.passed else write_diff_page(diffs / case.replace(":", "-"), reference, result, comparison,
