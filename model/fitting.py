@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .network import AutoDecoder, SDFNetwork, new_codes
+from .network import AutoDecoder, SDFNetwork
 from .samples import ShapeSamples
 from .spec import TrainingSpec
 from .training import clamped_l1
@@ -46,7 +46,7 @@ def fit_shape(network: SDFNetwork, training: TrainingSpec, positive: torch.Tenso
     """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration."""
     torch.manual_seed(fit.seed)
     network.eval().requires_grad_(False)
-    model = AutoDecoder(network, new_codes(network, replace(training, code_init_std=fit.init_std), 1))
+    model = AutoDecoder.one_shape(network, replace(training, code_init_std=fit.init_std))
     samples = ShapeSamples(["fit"], [positive], [negative])
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
     index = torch.zeros(1, dtype=torch.long)

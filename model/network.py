@@ -61,6 +61,20 @@ class AutoDecoder(nn.Module):
         network = SDFNetwork(network_spec)
         return cls(network, new_codes(network, training_spec, shape_count))
 
+    @classmethod
+    def one_shape(cls, network: SDFNetwork, training: TrainingSpec, codes: dict | None = None) -> "AutoDecoder":
+        """One shape's code (and, for local codes, its MLP) around ``network``, the way fitting,
+        reconstruction, rendering and import all hold a shape: fresh codes initialised as ``training``
+        says, or ``codes``, a one-shape state (a fitted code file's, or :meth:`shape_codes` of a model)."""
+        decoder = cls(network, new_codes(network, training, 1))
+        if codes is not None:
+            decoder.codes.load_state_dict(codes)
+        return decoder
+
+    def shape_codes(self, index: int) -> dict[str, torch.Tensor]:
+        """The state of shape ``index``'s code (and local MLP) alone, for :meth:`one_shape`."""
+        return {name: value[index:index + 1].clone() for name, value in self.codes.state_dict().items()}
+
     def forward(self, points: torch.Tensor, shape_index: torch.Tensor) -> torch.Tensor:
         """points (B, P, 3) of shapes shape_index (B,) -> sdf (B, P)."""
         features = self.network.encoding(points)

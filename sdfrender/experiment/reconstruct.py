@@ -114,13 +114,9 @@ def _read_manifest(layout: ReconstructionLayout) -> dict:
 
 def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
     """A one-shape auto-decoder holding the code (and local MLP) that training learned for ``shape_id``."""
-    from model.network import AutoDecoder, new_codes
+    from model.network import AutoDecoder
 
-    index = trained_ids.index(shape_id)
-    learned = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
-    state = {name: value[index:index + 1].clone() for name, value in model.codes.state_dict().items()}
-    learned.codes.load_state_dict(state)
-    return learned.eval()
+    return AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(trained_ids.index(shape_id))).eval()
 
 
 def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,13 +35,12 @@ def reconstructed_field(trained, code: Path):
     """The field of a fitted code file (``EXP/reconstructions/<split>/codes/...``) around the trained network."""
     from model.checkpoint import CheckpointError, load_tensors
     from model.field import ShapeField
-    from model.network import AutoDecoder, new_codes
+    from model.network import AutoDecoder
 
     model, _, spec = trained
-    fitted = AutoDecoder(model.network, new_codes(model.network, spec.training, 1))
     state = load_tensors(code, "fitted code file")
     try:
-        fitted.codes.load_state_dict(state["codes"])
+        fitted = AutoDecoder.one_shape(model.network, spec.training, state["codes"])
     except (KeyError, TypeError, RuntimeError, AttributeError):
         raise CheckpointError(f"{code}: not a fitted code of this experiment's network") from None
     return ShapeField(fitted, 0)
