@@ -60,12 +60,10 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
     from sdfrender.experiment.layout import record_dataset
     from sdfrender.experiment.reconstruct import reconstruct
     from sdfrender.experiment.shipped_default import shipped_experiment
-    from sdfrender.render.backend import use_backend
     from sdfrender.render.evaluators import resolve_evaluator
     from sdfrender.render.turntable import DEFAULT_EVALUATOR
     from sdfrender.utils.folder_lock import exclusive_folder
 
-    use_backend("auto")
     out = Path(out)
     with exclusive_folder(out, "demo"):
         sources = demo_meshes(out / "meshes")

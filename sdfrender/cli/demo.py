@@ -25,7 +25,9 @@ def add_parser(commands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sdfrender.demo import run_demo
+    from sdfrender.render.backend import use_backend
 
+    use_backend("auto")
     report = run_demo(args.out, retrain=args.retrain, progress=not args.quiet)
     eval_folder = ExperimentLayout(args.out / "experiment").eval
     print(f"demo: {report['shapes_ok']} shapes of the {'retrained' if args.retrain else 'shipped'} default model evaluated; "

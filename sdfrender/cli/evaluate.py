@@ -39,10 +39,13 @@ def run(args: argparse.Namespace) -> int:
     from sdfrender.eval.evaluate import evaluate
     from sdfrender.experiment.layout import ReconstructionLayout
     from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
 
     require_checkpoint(args.experiment)  # before offering to reconstruct
     load_rig(args.rig)  # a bad rig is refused before any work
+    if not args.no_images:
+        use_backend("auto")
     if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
               "defaults first", file=sys.stderr)

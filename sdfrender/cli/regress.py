@@ -33,7 +33,9 @@ def add_parser(commands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sdfrender.eval.regress import regress
+    from sdfrender.render.backend import use_backend
 
+    use_backend("auto")
     result = regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet)
     for comparison in result.comparisons:
         if not comparison.passed:

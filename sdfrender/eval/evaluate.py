@@ -106,10 +106,8 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
     (:func:`~sdfrender.render.turntable.render_turntable` resumes)."""
     from model.checkpoint import load_trained
     from sdfrender.experiment.shapes import reconstructed_field
-    from sdfrender.render.backend import use_backend
     from sdfrender.render.turntable import render_turntable
 
-    use_backend("auto")
     trained = load_trained(layout.experiment)
     for shape_id, entry in shapes.items():
         if entry["status"] != "ok":

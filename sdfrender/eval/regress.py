@@ -82,10 +82,8 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
     from model.checkpoint import checkpoint_path, load_trained
     from model.field import ShapeField
     from sdfrender.experiment.shapes import ShapeNotFound
-    from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
 
-    use_backend("auto")
     experiment = Path(experiment)
     rig = load_rig(rig_name)
     model, shape_ids, _ = load_trained(experiment)

@@ -1,80 +1,39 @@
-"""Sphere tracing of a learned SDF in Dr.Jit: one tracer, pluggable evaluators.
+"""Sphere tracing of a learned SDF in Dr.Jit: one tracer, pluggable evaluators (:class:`SDFEvaluator`).
 
 Per ray (a wavefront loop: each step evaluates only the rays still marching,
-compacted with ``dr.compress``):
+compacted with ``dr.compress``); docs/tracer.md explains each choice and
+bench/HISTORY.md has what each measured:
 
 1. clip the ray to the unit sphere, where every normalized shape lies;
 2. march ``t += max(w * step_factor * min(f, max_step), min_step)``. A
-   learned SDF is only trained to be a distance up to its clamp (DeepSDF's
-   delta = 0.1) and can overestimate beyond it, so steps never exceed
-   ``max_step``; ``step_factor < 1`` absorbs small overestimates near the
-   surface, and the minimum step (about half a pixel's footprint at the
-   shipped rigs' distance at 256^2, and at most half of it at any rig:
-   ``TraceSettings.for_pixels``) makes the ray cross the surface instead of
-   creeping towards it. Steps are over-relaxed (w = ``over_relaxation``, Keinert et
-   al. 2014, "Enhanced Sphere Tracing"): where an over-relaxed step was
-   longer than the plain one and the unbounding spheres of its two samples
-   do not overlap, the ray steps back and goes on with w = 1, so rays
-   grazing a surface need far fewer steps. The first step from a sample
-   with none just before it (where a ray enters the sphere or leaves the
-   empty-space walk) is plain: most rays that hit come in steeply there,
-   and where f falls by more than 2 / (0.9 w) - 1 (0.39) per unit along the
-   ray an over-relaxed step lands so close to the surface that the two
-   spheres leave a gap and the ray has to step back (a plain first step made 7-13% fewer evaluations per frame on the
-   trained DeepSDFs measured; bench/HISTORY.md). A ray whose SDF falls along it
-   also takes the secant step to where the line through its last two
-   samples crosses zero, plus half a minimum step, capped at
-   ``max_secant_step``: near the surface, where sphere steps shrink to the
-   minimum step, rays approaching at a slant reach it in one or two steps
-   instead of creeping (about a third fewer evaluations per frame on the
-   trained DeepSDFs measured; bench/render.py). Like the minimum step, this
-   can cross a feature thinner along the ray than the step without seeing
-   it. With an empty-space grid, rays skip the blocks that hold no surface
-   without evaluating the SDF, and move through the others by the free
-   space their corner values promise while that is at least a minimum step
-   (a ray whose SDF rose over its last step, leaving the surface, along the
-   ray to the far end of the corners' chords: 3-5% fewer evaluations per
-   frame on the trained DeepSDFs measured, bench/HISTORY.md).
-   Where a ray leaves that walk it has no sample before it, and the grid's
-   trilinear interpolation of its block's corners stands in for one: its
-   value (less the grid's measured error) and its slope along the ray. Where
-   they promise a secant step the ray jumps to its end without evaluating
-   the SDF where the walk left it (14-18% fewer evaluations per frame on
-   the trained DeepSDFs measured, hit masks within 3 of 65k pixels per
-   frame); elsewhere the slope
-   gives the first evaluated sample its secant step (8-11% fewer before the
-   jumps; bench/HISTORY.md);
-3. a hit is a sign change: the last two samples bracket the surface. A ray
-   that leaves the sphere is a miss, and so is one still marching after
-   ``max_steps`` (counted as unconverged). Grazing rays that pass close to
-   the surface without crossing it stay misses, so silhouettes are exact up
-   to features thinner along the ray than the step that crossed them. A
-   bracket from a grid sample holds the surface only if the SDF there is
-   outside, as the walk trusts; where refinement shows it is not, the ray
-   is refined again from its last sample (or the sphere), as a ray whose
-   first sample is inside;
-4. refine hits with precise evaluations of the Anderson-Bjorck variant of
-   false position inside the bracket, until |f| < ``refine_tolerance`` (at
-   most ``refine_steps``). Where a new point replaces the same end as the
-   one before it, the end that stays has its value scaled by
-   1 - f_new / f_replaced; the Illinois variant used before halved the
-   staying end's value at every step and left more rays short of
-   the tolerance after ``refine_steps`` (9% more evaluations per frame,
-   normals off a converged trace by 0.5 degrees at the 99th percentile
-   instead of 0.04; bench/HISTORY.md);
+   learned SDF is a distance only up to its training clamp (DeepSDF's 0.1),
+   so steps never exceed ``max_step``; ``step_factor < 1`` absorbs small
+   overestimates, and the minimum step (at most half a pixel's footprint at
+   the shape, ``TraceSettings.for_pixels``) makes the ray cross the surface
+   instead of creeping towards it. Steps are over-relaxed (Keinert et al.
+   2014) with a step back where the unbounding spheres of two samples leave
+   a gap; the first step from a ray's first sample is plain. Where f falls
+   along the ray, the secant step to the zero of the line through the last
+   two samples is taken when longer. With an empty-space grid, rays skip
+   blocks that hold no surface and move through the others by the free
+   space their corner values promise; where a ray leaves that walk, the
+   grid's interpolated value and slope stand in for a sample;
+3. a hit is a sign change between the last two samples; a ray that leaves
+   the sphere, or is still marching after ``max_steps``, is a miss. Grazing
+   rays that do not cross the surface stay misses, so silhouettes are exact
+   up to features thinner along the ray than a step;
+4. refine hits with Anderson-Bjorck false position inside the bracket until
+   |f| < ``refine_tolerance`` (at most ``refine_steps``);
 5. a reverse-mode AD pass at the refined hits (``NORMAL_BATCH`` at a time,
-   which bounds the memory it keeps) gives the normals (the normalized
-   gradient) and a last Newton correction of the depth from the same
-   evaluation.
+   which bounds its memory) gives the normals and a last Newton correction
+   of the depth.
 
-Depth is the ray distance from the ray origin (Mitsuba's near plane), as in
+Depth is the ray distance from the ray origin (Mitsuba's near plane), as
 Mitsuba's ``aov`` depth, so images line up with the ground truth. With an
 evaluator whose marching is imprecise (bf16), every marching value below the
 precise band is evaluated again precisely, so hits, refinement and normals
-are decided in fp32 and only the steps far from the surface are cheap. The
-band is ``precise_band`` or ``band_over_error`` times the largest marching
-error the evaluator measured on its field (``march_error``), whichever is
-wider: beyond it, no error the evaluator measured could flip a value's sign.
+are decided in fp32: the band is ``precise_band`` or ``band_over_error``
+times the evaluator's measured ``march_error``, whichever is wider.
 """
 
 from __future__ import annotations

@@ -90,8 +90,12 @@ class ShapeRenderer:
         from sdfrender.render.evaluators import make_evaluator, prepare_for_tracing
         from sdfrender.render.mesh_render import mesh_scene
 
+        import mitsuba as mi
+
         if field is None and gt_mesh is None and isinstance(evaluator, str):
             raise RenderError("nothing to render: give a field, a mesh or both")
+        if mi.variant() is None:  # chosen by the command (sdfrender.render.backend.use_backend), never here
+            raise RenderError("no Mitsuba variant is set: call sdfrender.render.backend.use_backend first")
         self.rig = rig
         if isinstance(evaluator, str):
             self.evaluator = make_evaluator(evaluator, field, portable) if field is not None else None
