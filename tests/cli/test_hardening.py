@@ -452,6 +452,29 @@ def test_a_finished_dataset_run_again_writes_nothing(four_shapes, tmp_path):
     assert tree(data) == before  # read-only storage would do
 
 
+def test_on_read_only_storage_a_finished_dataset_runs_again_and_new_work_is_one_line(four_shapes, tmp_path, capsys):
+    """A real read-only file system (a read-only bind mount; needs root, as CI runs)."""
+    _, layout = four_shapes
+    data = shutil.copytree(layout.root, tmp_path / "source" / "data")
+    mount = tmp_path / "mount" / "data"  # the same folder name: the dataset's key in its split files
+    mount.mkdir(parents=True)
+    if os.geteuid() != 0 or subprocess.run(["mount", "--bind", str(data), str(mount)], capture_output=True).returncode:
+        pytest.skip("needs root and mount(8) for a read-only bind mount")
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", str(mount)], capture_output=True).returncode:
+            pytest.skip("the bind mount cannot be made read-only here")
+        settings = json.loads((mount / "prepare.json").read_text())["settings"]["sampling"]
+        sources = [record["source"] for record in json.loads((mount / "prepare.json").read_text())["shapes"].values()]
+        common = ["--out", str(mount), "--samples", str(settings["samples"]), "--surface-samples",
+                  str(settings["surface_samples"]), "--test-fraction", "0", "--quiet"]
+        assert main(["prepare", *sources, *common]) == 0
+        capsys.readouterr()
+        assert main(["prepare", *sources, str(REPO / "scenes" / "meshes" / "cc0" / "bob.obj"), *common]) == 2
+        one_error_line(capsys, str(mount), "cannot write here")
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
+
+
 # 9. Regression references: corrupt ones, and replacing them
 
 
