@@ -60,6 +60,7 @@ class GroupedDecoder(nn.Module):
             raise ValueError("grouped inference needs an inference copy of the decoder (eval mode, no dropout)")
         self.latent_in = decoder.latent_in
         self.run_length = max(64, RUN_MULTIPLY_ADDS // max(len(layer.bias) for layer in decoder.layers) ** 2)
+        self.min_bounded_points, self.max_first_active = MIN_BOUNDED_POINTS, MAX_FIRST_ACTIVE  # where runs skip the bound
         # the matmuls' multiply-adds so far, forward and (where the points need a gradient) backward,
         # and the whole decoder's for the same points
         self.multiply_adds, self.dense_multiply_adds = 0, 0
@@ -116,7 +117,7 @@ class GroupedDecoder(nn.Module):
         # added to the module's counters once per call (its setattr is slow)
         multiply_adds, dense_multiply_adds, points = 0, 0, varying.shape[1]
         last = len(layers) - 1
-        bounded = [run.shape[1] >= MIN_BOUNDED_POINTS for run in runs]
+        bounded = [run.shape[1] >= self.min_bounded_points for run in runs]
         for index, (weight, transposed, positive, negative, bias) in enumerate(layers):
             reads = [self._reads(index, *state) for state in zip(runs, activations, active, extremes)]
             dense_multiply_adds += (2 if gradient else 1) * weight.numel() * points
@@ -156,7 +157,7 @@ class GroupedDecoder(nn.Module):
                 activations[run] = z.index_select(0, local).relu_()
                 active[run] = local if alive is None else alive.index_select(0, local)
                 if index == 0:  # a run spread out in space activates many first-layer units
-                    bounded[run] &= len(local) <= MAX_FIRST_ACTIVE * len(bias)
+                    bounded[run] &= len(local) <= self.max_first_active * len(bias)
                 if index + 1 < last and bounded[run]:  # the next layer's bound reads them
                     extremes[run] = (largest.index_select(0, local), activations[run].amin(dim=1))
                 if gradient:

@@ -24,7 +24,7 @@ bench/HISTORY.md has what each measured:
    up to features thinner along the ray than a step;
 4. refine hits with Anderson-Bjorck false position inside the bracket until
    |f| < ``refine_tolerance`` (at most ``refine_steps``);
-5. a reverse-mode AD pass at the refined hits (``NORMAL_BATCH`` at a time,
+5. a reverse-mode AD pass at the refined hits (``normal_batch`` at a time,
    which bounds its memory) gives the normals and a last Newton correction
    of the depth.
 
@@ -47,12 +47,6 @@ import numpy as np
 
 from sdfrender.render.depth_normals import DepthNormals
 from sdfrender.render.empty_space import TRUSTED_DISTANCE
-
-NORMAL_BATCH = 2**17  # points per reverse-mode pass of the normals (half of 4 frames' pixels at 256^2)
-# rays traced in one wavefront at most (4 frames of 1024^2): its memory grows with its rays, about 660 bytes
-# a ray for the paper-size DeepSDF (a 4-frame trace at 1024^2 peaked at 2.9 GB; bench/HISTORY.md)
-WAVEFRONT_RAYS = 4 * 1024**2
-
 
 class SDFEvaluator(Protocol):
     """What the tracer needs of an SDF evaluator, and nothing more. Every evaluator derives from this
@@ -88,6 +82,10 @@ class TraceSettings:
     precise_band: float = 1e-3  # imprecise (bf16) marching values below this are evaluated again precisely; the
     # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (docs/tracer.md)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
+    normal_batch: int = 2**17  # points per reverse-mode pass of the normals (half of 4 frames' pixels at 256^2)
+    # rays traced in one wavefront at most (4 frames of 1024^2): its memory grows with its rays, about 660 bytes
+    # a ray for the paper-size DeepSDF (a 4-frame trace at 1024^2 peaked at 2.9 GB; bench/HISTORY.md)
+    wavefront_rays: int = 4 * 1024**2
 
     def for_pixels(self, footprint: float) -> "TraceSettings":
         """These settings with a minimum step of at most half a pixel's ``footprint`` at the shape (a rig's
@@ -131,13 +129,13 @@ def trace_views(rays, evaluator, resolution: tuple[int, int], settings: TraceSet
                 empty_space=None) -> tuple[list[DepthNormals], int]:
     """Trace several views' rays ([(origins, directions)], each of ``resolution``) in one wavefront:
     the last rays of every view share the evaluator's calls. Their images and the evaluations of all.
-    Beyond ``WAVEFRONT_RAYS`` rays, the views' rows are traced in tiles of at most that many."""
+    Beyond ``settings.wavefront_rays`` rays, the views' rows are traced in tiles of at most that many."""
     import mitsuba as mi
 
     origins, directions = (mi.Vector3f([dr.concat([ray[part][axis] for ray in rays]) for axis in range(3)]) for part in (0, 1))
     width, height = resolution
     depth, normals, evaluations = [], [], 0
-    for part in _index_batches(width * height * len(rays), max(1, WAVEFRONT_RAYS // width) * width):  # whole rows
+    for part in _index_batches(width * height * len(rays), max(1, settings.wavefront_rays // width) * width):  # whole rows
         result = trace(dr.gather(mi.Vector3f, origins, part), dr.gather(mi.Vector3f, directions, part), evaluator,
                        (width, dr.width(part) // width), settings, empty_space)
         depth.append(result.image.depth)
@@ -256,7 +254,7 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     bracket = dr.abs(t1 - t0)
 
     # 5. normals and a last Newton step from reverse-mode passes
-    f, gradient = _values_and_gradients(evaluator, o + d * t_estimate)
+    f, gradient = _values_and_gradients(evaluator, o + d * t_estimate, settings.normal_batch)
     slope = dr.dot(gradient, d)
     correction = dr.select(slope < -1e-3, -f / slope, 0.0)
     t_final = t_estimate + dr.clip(correction, -bracket, bracket)
@@ -278,15 +276,15 @@ def _stage_counts(marched, hit, evaluations: int) -> dict[str, int]:
             "rays that hit": int(hit.sum()), "rays that miss after evaluating": int((marched[~hit] > 0).sum())}
 
 
-def _values_and_gradients(evaluator, points):
-    """The SDF and its gradient at ``points``, from reverse-mode passes of at most ``NORMAL_BATCH`` points
+def _values_and_gradients(evaluator, points, batch_size: int):
+    """The SDF and its gradient at ``points``, from reverse-mode passes of at most ``batch_size`` points
     each: what a pass keeps for its backward step grows with its points (0.7 kB a point for a paper-size
     DeepSDF through the torch evaluator), and a large render's hits would otherwise all be in one."""
     import mitsuba as mi
 
     count = dr.width(points)
     values, gradients = dr.zeros(mi.Float, count), dr.zeros(mi.Vector3f, count)
-    for batch in _index_batches(count, NORMAL_BATCH):
+    for batch in _index_batches(count, batch_size):
         part = dr.gather(mi.Vector3f, points, batch)
         dr.enable_grad(part)
         f = evaluator(part, True)

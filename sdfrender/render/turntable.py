@@ -51,21 +51,23 @@ class RenderError(ValueError):
 
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views), fewer where they would be more than the tracer's
-# WAVEFRONT_RAYS: the last rays of every frame share the network's calls, and the more points a call
+# wavefront_rays (TraceSettings): the last rays of every frame share the network's calls, and the more points a call
 # holds, the more compact its runs and the fewer units each multiplies (model.grouped_inference). The
 # same images; a 24-frame paper-size turntable traced whole took 0.46 of the dense multiply-adds against
 # 0.51 in groups of 4, and frames were 1.03-1.24x faster (the shipped model's 1.02-1.33x; bench/HISTORY.md)
 FRAMES_PER_TRACE = 24
 
 
-def frame_groups(frames: list[int], pixels: int) -> list[list[int]]:
-    """``frames`` of ``pixels`` rays each in the groups traced together: FRAMES_PER_TRACE at a time, fewer
-    where they would be more than the tracer's WAVEFRONT_RAYS rays, and at least one. The tracer would tile
-    a larger group anyway; but a group's frames are written only once all of it is traced, so large frames
-    go one at a time and an interrupted render keeps more of them."""
-    from sdfrender.render.sphere_tracer import WAVEFRONT_RAYS
+def frame_groups(frames: list[int], pixels: int, frames_per_trace: int = FRAMES_PER_TRACE,
+                 wavefront_rays: int | None = None) -> list[list[int]]:
+    """``frames`` of ``pixels`` rays each in the groups traced together: ``frames_per_trace`` at a time,
+    fewer where they would be more than the tracer's ``wavefront_rays`` (default: the tracer's), and at
+    least one. The tracer would tile a larger group anyway; but a group's frames are written only once all
+    of it is traced, so large frames go one at a time and an interrupted render keeps more of them."""
+    from sdfrender.render.sphere_tracer import TraceSettings
 
-    size = max(1, min(FRAMES_PER_TRACE, WAVEFRONT_RAYS // pixels))
+    wavefront_rays = wavefront_rays or TraceSettings().wavefront_rays
+    size = max(1, min(frames_per_trace, wavefront_rays // pixels))
     return [frames[first:first + size] for first in range(0, len(frames), size)]
 
 
@@ -83,12 +85,15 @@ class ShapeRenderer:
     """Renders one shape's neural field and/or GT mesh through the cameras of a rig."""
 
     def __init__(self, rig: Rig, field=None, gt_mesh: Path | None = None, evaluator="torch",
-                 smooth_gt: bool = False, portable: bool = False):
+                 smooth_gt: bool = False, portable: bool = False, trace_settings=None):
         """``evaluator``: a name of :data:`~sdfrender.render.evaluators.EVALUATORS` for ``field``, or an
         evaluator object (e.g. :class:`~sdfrender.render.evaluators.AnalyticSphere`) in place of a field;
-        ``portable``: the same images on every CPU (:func:`~sdfrender.render.evaluators.make_evaluator`)."""
+        ``portable``: the same images on every CPU (:func:`~sdfrender.render.evaluators.make_evaluator`);
+        ``trace_settings``: the tracer's :class:`~sdfrender.render.sphere_tracer.TraceSettings` (default:
+        its defaults), made finer where the rig's pixels need it."""
         from sdfrender.render.evaluators import make_evaluator, prepare_for_tracing
         from sdfrender.render.mesh_render import mesh_scene
+        from sdfrender.render.sphere_tracer import TraceSettings
 
         import mitsuba as mi
 
@@ -97,6 +102,7 @@ class ShapeRenderer:
         if mi.variant() is None:  # chosen by the command (sdfrender.render.backend.use_backend), never here
             raise RenderError("no Mitsuba variant is set: call sdfrender.render.backend.use_backend first")
         self.rig = rig
+        self.trace_settings = (trace_settings or TraceSettings()).for_pixels(rig.pixel_footprint())
         if isinstance(evaluator, str):
             self.evaluator = make_evaluator(evaluator, field, portable) if field is not None else None
         else:  # an evaluator object, e.g. an analytic SDF
@@ -119,15 +125,14 @@ class ShapeRenderer:
         of every frame then share the network's calls (small calls run far below its large-batch
         speed). Each view's neural seconds and evaluations are the group's, shared equally."""
         from sdfrender.render.mesh_render import render_mesh
-        from sdfrender.render.sphere_tracer import TraceSettings, trace_views
+        from sdfrender.render.sphere_tracer import trace_views
 
         cameras = [self.rig.camera(frame) for frame in frames]
         size = self.rig.resolution
         neural, evaluations, start = [None] * len(frames), 0, time.perf_counter()
         if self.evaluator is not None:
-            settings = TraceSettings().for_pixels(self.rig.pixel_footprint())
-            neural, evaluations = trace_views([camera.rays for camera in cameras], self.evaluator, (size, size), settings,
-                                              empty_space=self.grid)
+            neural, evaluations = trace_views([camera.rays for camera in cameras], self.evaluator, (size, size),
+                                              self.trace_settings, empty_space=self.grid)
         neural_seconds = time.perf_counter() - start
         views = []
         for camera, image in zip(cameras, neural):
@@ -173,14 +178,14 @@ def frame_folder(out: Path, frame: int) -> Path:
     return out / "frames" / f"{frame:03d}"
 
 
-def turntable_frame(folder: Path) -> np.ndarray:
+def turntable_frame(folder: Path, panel_size: int = GIF_PANEL_SIZE) -> np.ndarray:
     """GT | neural | normal error, side by side, from a frame's PNGs, each averaged over blocks of the least
-    whole number of pixels squared that makes it at most GIF_PANEL_SIZE pixels high."""
+    whole number of pixels squared that makes it at most ``panel_size`` pixels high."""
     import imageio.v3 as iio
 
     names = [name for name in ("gt_shaded", "neural_shaded", "normal_error") if (folder / f"{name}.png").is_file()]
     panels = [iio.imread(folder / f"{name}.png")[..., :3] for name in names]
-    factor = -(-panels[0].shape[0] // GIF_PANEL_SIZE)
+    factor = -(-panels[0].shape[0] // panel_size)
     if factor > 1:
         panels = [_block_mean(panel, factor) for panel in panels]
     return np.concatenate(panels, axis=1)
@@ -242,10 +247,14 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
 
 
 def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
-                     label: str = "", smooth_gt: bool = False, progress: bool = True, gt_source: str | None = None) -> dict:
+                     label: str = "", smooth_gt: bool = False, progress: bool = True, gt_source: str | None = None,
+                     frames_per_trace: int = FRAMES_PER_TRACE, trace_settings=None,
+                     gif_panel_size: int = GIF_PANEL_SIZE) -> dict:
     """Render every frame of ``rig`` into ``out``, keeping the frames an interrupted run with the same
     :func:`render_fingerprint` finished; return (and write) ``render.json``. ``gt_mesh``: a mesh file, or
-    (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``)."""
+    (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``); frames are traced
+    ``frames_per_trace`` at a time (:func:`frame_groups`) with ``trace_settings`` (:class:`ShapeRenderer`);
+    the GIF's panels are at most ``gif_panel_size`` pixels high."""
     from tqdm import tqdm
 
     from sdfrender.render.image_files import write_gif
@@ -263,12 +272,13 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
     bar = tqdm(total=rig.frames, initial=rig.frames - len(missing), desc=f"render {label}".strip(), unit="frame",
                disable=not progress, file=sys.stderr)
     if missing:
-        renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt)
+        renderer = ShapeRenderer(rig, field, gt_mesh, evaluator, smooth_gt, trace_settings=trace_settings)
         report["empty_space_grid"] = {
             "seconds": round(renderer.grid_seconds, 3), "sdf_evaluations": renderer.grid.evaluations,
             "occupied_fraction": renderer.grid.occupied_fraction, "value_error": renderer.grid.value_error,
         } if renderer.grid else None
-    for group in frame_groups(missing, rig.resolution**2):
+    wavefront_rays = renderer.trace_settings.wavefront_rays if missing else None
+    for group in frame_groups(missing, rig.resolution**2, frames_per_trace, wavefront_rays):
         together = f"frames {group[0]}-{group[-1]} together" if len(group) > 1 else f"frame {group[0]}"
         bar.set_postfix_str(f"rendering {together}")
         views = renderer.views(group)
@@ -280,7 +290,7 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
             bar.update()
     bar.close()
     _remove_frames_from(out, rig.frames)
-    write_gif(out / "turntable.gif", [turntable_frame(frame_folder(out, frame)) for frame in range(rig.frames)])
+    write_gif(out / "turntable.gif", [turntable_frame(frame_folder(out, frame), gif_panel_size) for frame in range(rig.frames)])
     if field is not None and not any(record["neural_pixels_hit"] for record in records.values()):
         warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
     report["complete"] = True

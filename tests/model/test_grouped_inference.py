@@ -23,15 +23,15 @@ def in_ball(count: int, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("bound_from", [0, 10**9], ids=["bounded", "unbounded"])
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant, bound_from, monkeypatch):
+def test_a_grouped_field_has_the_values_and_gradients_of_the_whole_one(variant, bound_from):
     """For every variant, over runs that each leave units out, with and without the interval bound on
     their outputs: the SDF and its gradient up to rounding."""
-    monkeypatch.setattr(grouped_inference, "MIN_BOUNDED_POINTS", bound_from)
-    monkeypatch.setattr(grouped_inference, "MAX_FIRST_ACTIVE", 1.0)  # however spread out the runs are
     grouped, whole = grouped_and_whole(variant)
     decoder = grouped.model.network.decoder
     assert isinstance(decoder, GroupedDecoder)
     decoder.run_length = 64  # many runs over these points
+    decoder.min_bounded_points = bound_from
+    decoder.max_first_active = 1.0  # however spread out the runs are
     points = in_ball(3000, seed=2)
     values = []
     for field in (whole, grouped):

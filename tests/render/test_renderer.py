@@ -663,11 +663,9 @@ def test_an_interrupted_render_resumes_with_the_frames_it_finished(tmp_path, mon
 
     bob, spot = (load_shape(shipped_experiment(), shape) for shape in ("cc0/bob", "cc0/spot"))
     six = load_rig("turntable").with_overrides(frames=6, resolution=32)
-    monkeypatch.setattr(sdfrender.render.turntable, "FRAMES_PER_TRACE", 4)  # two groups, so a render can stop between them
-
-    def render(out, shape, rig=six):
+    def render(out, shape, rig=six):  # 4 frames per trace: two groups, so a render can stop between them
         return sdfrender.render.turntable.render_turntable(rig, out, shape.field, shape.gt_mesh, "torch", label="cc0/bob",
-                                                 progress=False)
+                                                           progress=False, frames_per_trace=4)
 
     traced, views = [], sdfrender.render.turntable.ShapeRenderer.views
 
@@ -749,8 +747,8 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
 
 def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monkeypatch):
     import sdfrender.render.turntable
-    import sdfrender.render.sphere_tracer
     from sdfrender.experiment.shapes import load_shape
+    from sdfrender.render.sphere_tracer import TraceSettings
     from sdfrender.render.turntable import frame_groups
     from sdfrender.experiment.shipped_default import shipped_experiment
 
@@ -759,10 +757,10 @@ def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monke
     assert frame_groups([0, 1, 2], 2048**2) == [[0], [1], [2]] == frame_groups([0, 1, 2], 4096**2)
     traced, views = [], sdfrender.render.turntable.ShapeRenderer.views
     monkeypatch.setattr(sdfrender.render.turntable.ShapeRenderer, "views", lambda renderer, frames: traced.append(frames) or views(renderer, frames))
-    monkeypatch.setattr(sdfrender.render.sphere_tracer, "WAVEFRONT_RAYS", 2 * 32**2)
     bob = load_shape(shipped_experiment(), "cc0/bob")
     rig = load_rig("turntable").with_overrides(frames=3, resolution=32)
-    sdfrender.render.turntable.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False)
+    sdfrender.render.turntable.render_turntable(rig, tmp_path, bob.field, bob.gt_mesh, "torch", progress=False,
+                                                trace_settings=TraceSettings(wavefront_rays=2 * 32**2))
     assert traced == [[0, 1], [2]]
 
 
@@ -783,19 +781,20 @@ def test_a_trace_counts_where_its_evaluations_go():
     assert stages["marching, rays that hit"] + stages["marching, rays that miss"] < result.evaluations
 
 
-def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, monkeypatch, shipped_meshes):
+def test_the_turntable_gif_shows_large_renders_reduced(tmp_path, shipped_meshes):
     import imageio.v3 as iio
 
     import sdfrender.render.turntable
-    from sdfrender.cli import main
+    from sdfrender.data.prepare import load_normalized
 
-    monkeypatch.setattr(sdfrender.render.turntable, "GIF_PANEL_SIZE", 16)
+    mesh, _ = load_normalized(shipped_meshes / "cc0" / "spot.obj")
     out = tmp_path / "spot"
-    assert main(["render", "--mesh", str(shipped_meshes / "cc0" / "spot.obj"), "--frames", "2", "--resolution", "40",
-                 "--out", str(out), "--quiet"]) == 0
+    rig = load_rig("turntable").with_overrides(frames=2, resolution=40)
+    sdfrender.render.turntable.render_turntable(rig, out, gt_mesh=(mesh.vertices, mesh.faces), progress=False,
+                                                gif_panel_size=16)
     shaded = iio.imread(out / "frames" / "001" / "gt_shaded.png")[..., :3].astype(float)
     assert shaded.shape == (40, 40, 3)  # the frame's own images keep the rig's resolution
-    reduced = sdfrender.render.turntable.turntable_frame(out / "frames" / "001")
+    reduced = sdfrender.render.turntable.turntable_frame(out / "frames" / "001", 16)
     assert reduced.shape == (13, 13, 3)  # 40 / 3, the least whole factor that fits in 16
     assert np.abs(reduced - shaded[:39, :39].reshape(13, 3, 13, 3, 3).mean(axis=(1, 3))).max() <= 0.5
     assert iio.imread(out / "turntable.gif", index=None).shape[:3] == (2, 13, 13)
@@ -814,9 +813,9 @@ def test_views_beyond_a_wavefront_are_traced_in_tiles_of_rows_with_the_same_imag
     settings = TraceSettings().for_pixels(rig.pixel_footprint())
     whole, whole_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
     traced = []
-    monkeypatch.setattr(sdfrender.render.sphere_tracer, "WAVEFRONT_RAYS", 10 * 32)  # tiles of 10 rows, one across the views
     monkeypatch.setattr(sdfrender.render.sphere_tracer, "trace", lambda origins, *args: traced.append(dr.width(origins)) or trace(origins, *args))
-    tiled, tiled_evaluations = trace_views(rays, AnalyticTorus(), (32, 32), settings)
+    tiled, tiled_evaluations = trace_views(rays, AnalyticTorus(), (32, 32),
+                                           replace(settings, wavefront_rays=10 * 32))  # tiles of 10 rows, one across the views
     assert traced == [320] * 6 + [4 * 32]
     assert tiled_evaluations == whole_evaluations
     for one, other in zip(whole, tiled):

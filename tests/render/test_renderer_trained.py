@@ -96,10 +96,10 @@ def test_frames_traced_together_give_the_images_of_frames_traced_one_by_one(spot
 
 
 def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, monkeypatch):
-    import sdfrender.render.sphere_tracer
+    from sdfrender.render.sphere_tracer import TraceSettings
 
-    monkeypatch.setattr(sdfrender.render.sphere_tracer, "NORMAL_BATCH", 1000)  # a frame's hits in several passes
-    batched = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch").views(list(FRAMES))
+    settings = TraceSettings(normal_batch=1000)  # a frame's hits in several passes
+    batched = ShapeRenderer(load_rig("turntable"), spot, evaluator="torch", trace_settings=settings).views(list(FRAMES))
     assert all(alone.hit.sum() > 3 * 1000 for alone in renders["torch"])
     assert_batch_composition_moves_rounding_only(renders["torch"], batched)
 
