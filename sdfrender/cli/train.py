@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from sdfrender.cli.common import EXIT_OK
@@ -42,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet,
                            chunk_samples=args.chunk_samples)
     summary = train_on_dataset(resolve_spec(args.spec), args.data, args.split, args.out, options)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
+    if summary["writer"]:
         print(f"trained {summary['shapes']} shapes to epoch {summary['epoch']}, loss {summary['loss']:.5f}; "
               f"experiment in {args.out}")
     return EXIT_OK

@@ -14,8 +14,8 @@ from sdfrender.utils.folder_lock import exclusive_folder
 
 def train_on_dataset(spec, data: Path, split: str, out: Path, options) -> dict:
     """Train (or with ``options.resume`` resume) ``spec`` on ``split`` of the dataset ``data`` into
-    ``out``; return :func:`model.training.train`'s summary plus ``shapes``. Under torchrun only rank 0
-    locks the folder and records the dataset (it alone writes)."""
+    ``out``; return :func:`model.training.train`'s summary plus ``shapes`` and ``writer`` (whether this
+    process writes: under torchrun only rank 0 locks the folder, records the dataset and reports)."""
     from model.samples import SampleError, ShapeSamples
     from model.training import train
 
@@ -31,4 +31,4 @@ def train_on_dataset(spec, data: Path, split: str, out: Path, options) -> dict:
         summary = train(spec, samples, Path(out), options)
         if writes:
             record_dataset(out, data, split)
-    return {**summary, "shapes": len(shape_ids)}
+    return {**summary, "shapes": len(shape_ids), "writer": writes}

@@ -50,7 +50,7 @@ def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_n
     the LLVM one); the current variant is restored afterwards."""
     import mitsuba as mi
 
-    from sdfrender.render.rigs import pixel_centre_rays
+    from sdfrender.render.rigs import directions_image, pixel_centre_rays
 
     previous = mi.variant()
     mi.set_variant(variant)
@@ -59,7 +59,7 @@ def render_mesh_in_variant(mesh: Path, sensor_dict: dict, variant: str, smooth_n
     finally:
         mi.set_variant(previous)
     _, directions = pixel_centre_rays(mi.load_dict(sensor_dict))  # the same sensor in the current variant
-    return _camera_facing(image, np.array(directions, dtype=np.float32).T.reshape(image.shape[:2] + (3,)))
+    return _camera_facing(image, directions_image(directions, *image.shape[:2]))
 
 
 def _aov_image(shape, sensor_dict: dict) -> np.ndarray:

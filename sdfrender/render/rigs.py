@@ -136,8 +136,7 @@ class Camera:
 
     def directions(self):
         """The rays' directions as an (H, W, 3) float32 array."""
-        size = self.rig.resolution
-        return np.array(self.rays[1], dtype=np.float32).T.reshape(size, size, 3)
+        return directions_image(self.rays[1], self.rig.resolution, self.rig.resolution)
 
 
 def shipped_rigs() -> list[str]:
@@ -178,6 +177,11 @@ def _is_integer(value) -> bool:
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def directions_image(directions, height: int, width: int) -> np.ndarray:
+    """Ray directions (a Dr.Jit ``Vector3f`` of row-major pixels) as an (H, W, 3) float32 array."""
+    return np.array(directions, dtype=np.float32).T.reshape(height, width, 3)
 
 
 def pixel_centre_rays(sensor):
