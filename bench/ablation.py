@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from model.spec import SHIPPED_SPECS
+from sdfrender_model.spec import SHIPPED_SPECS
 
 VARIANTS = [
     "deepsdf-cpu",

@@ -6,7 +6,7 @@ coarse-to-fine marching cubes at --resolution, whose evaluations are
 compared with the (resolution + 1)^3 points of a dense grid. Meshing runs
 as `reconstruct` does (bf16 where the CPU has it, values near the surface
 in fp32, in runs of nearby points through the hidden units active in each,
-model.grouped_inference), in fp32 alone (grouped too), and, as the
+sdfrender_model.grouped_inference), in fp32 alone (grouped too), and, as the
 baseline, through the whole fp32 network (each --repeats times, the
 fastest counted); the largest distance between the first two meshes'
 vertices and the baseline's is printed (0 when they are the same mesh).
@@ -26,13 +26,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.checkpoint import load_trained  # noqa: E402
-from model.field import ShapeField  # noqa: E402
-from model.fitting import FitSpec, fit_shape  # noqa: E402
-from model.meshing import extract_mesh  # noqa: E402
-from model.samples import ShapeSamples  # noqa: E402
+from sdfrender_model.checkpoint import load_trained  # noqa: E402
+from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.fitting import FitSpec, fit_shape  # noqa: E402
+from sdfrender_model.meshing import extract_mesh  # noqa: E402
+from sdfrender_model.samples import ShapeSamples  # noqa: E402
 from sdfrender.eval.mesh_metrics import largest_vertex_gap  # noqa: E402
-from model.field import default_precision  # noqa: E402
+from sdfrender_model.field import default_precision  # noqa: E402
 from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 
 

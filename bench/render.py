@@ -17,7 +17,7 @@ and on those that miss, refinement, and the normals' points; the tracer's own
 counts). Also the largest bf16-vs-fp32 SDF difference near the surface (what the
 tracer's precise band must exceed), and for the fp32 torch evaluator its
 turntable's network arithmetic per frame (its grouped inference counts its
-multiply-adds, model.grouped_inference) against this run's best fp32 GEMM
+multiply-adds, sdfrender_model.grouped_inference) against this run's best fp32 GEMM
 rate (the least time its matmuls can take here). Medians over frames;
 --frames views, evenly spaced over the turntable, for the single frames and
 the baseline.
@@ -40,10 +40,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mitsuba as mi  # noqa: E402
 
 from bench.train import gemm_peak  # noqa: E402
-from model.checkpoint import load_trained  # noqa: E402
-from model.field import ShapeField  # noqa: E402
-from model.meshing import extract_mesh  # noqa: E402
-from model.grouped_inference import GroupedDecoder  # noqa: E402
+from sdfrender_model.checkpoint import load_trained  # noqa: E402
+from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.meshing import extract_mesh  # noqa: E402
+from sdfrender_model.grouped_inference import GroupedDecoder  # noqa: E402
 from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender.render.rigs import load_rig  # noqa: E402

@@ -27,10 +27,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.network import AutoDecoder  # noqa: E402
-from model.samples import ShapeSamples  # noqa: E402
-from model.spec import resolve_spec  # noqa: E402
-from model.training import TrainOptions, clamped_l1, train  # noqa: E402
+from sdfrender_model.network import AutoDecoder  # noqa: E402
+from sdfrender_model.samples import ShapeSamples  # noqa: E402
+from sdfrender_model.spec import resolve_spec  # noqa: E402
+from sdfrender_model.training import TrainOptions, clamped_l1, train  # noqa: E402
 
 MODELS = ["deepsdf", "deepsdf-cpu", "attention-self", "attention-self-cpu"]
 SCENES, SAMPLES_PER_SCENE = 8, 1024  # 8192 samples per pass, the default --chunk-samples of training

@@ -115,7 +115,7 @@ def bf16_units() -> list[str]:
 def _native_bf16() -> bool:
     """Whether this CPU computes bf16 natively, as oneDNN's fused bf16 call needs: on an AVX2-only CPU it
     fails to build ("could not create a primitive descriptor"). Asked once (layers ask per call), of this
-    module's own ``bf16_units``, which a test's stand-in for ``model.field.bf16_units`` leaves alone."""
+    module's own ``bf16_units``, which a test's stand-in for ``sdfrender_model.field.bf16_units`` leaves alone."""
     return bool(bf16_units())
 
 
@@ -131,7 +131,7 @@ def _scale_columns(weight: torch.Tensor, columns: int, scale: float) -> torch.Te
 def join_parts(weight: torch.Tensor, bias: torch.Tensor, parts: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """linear(cat(parts), weight, bias) for parts (B, P or 1, width) as one matmul's (inputs, weight,
     bias): the parts given per point are joined, the encoded point to its own precision where it is
-    finer than the weights' (bf16 inference; ``model.encoding.finer_point``); a part given once per
+    finer than the weights' (bf16 inference; ``sdfrender_model.encoding.finer_point``); a part given once per
     shape (B, 1, width) joins the bias, which is then (B, 1, out)."""
     points = max(part.shape[-2] for part in parts)
     columns = weight.split([part.shape[-1] for part in parts], dim=1)

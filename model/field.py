@@ -39,7 +39,7 @@ class ShapeField:
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> sdf (N,); differentiable with respect to the points, which stay in
-        float32 (or wider) in a bf16 field (model.encoding)."""
+        float32 (or wider) in a bf16 field (sdfrender_model.encoding)."""
         index = torch.tensor([self.shape_index], device=points.device)
         return self.model(points[None].to(torch.promote_types(self.dtype, torch.float32)), index)[0]
 
@@ -49,7 +49,7 @@ class ShapeField:
         ``dtype`` (bf16 avoids autocast's per-call weight casts). Gradients with respect to
         the points still flow. ``grouped`` (fp32 on the CPU): its :meth:`in_chunks` evaluates
         points in Morton order, each run of them through only the hidden units that can be active
-        somewhere in it (:mod:`model.grouped_inference`): the same values up to rounding, fewer multiply-adds."""
+        somewhere in it (:mod:`sdfrender_model.grouped_inference`): the same values up to rounding, fewer multiply-adds."""
         network = SDFNetwork(dataclasses.replace(self.spec, weight_norm=False, dropout=0.0))
         network.load_state_dict(_folded_state(self.model.network))
         model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False).to(dtype)
@@ -116,7 +116,7 @@ def _folded_state(network: SDFNetwork) -> dict[str, torch.Tensor]:
 class MeshingSDF:
     """(M, 3) numpy points -> (M,) SDF values for marching cubes.
 
-    The fp32 copy (``precise``) is grouped (:mod:`model.grouped_inference`). With a bf16 copy (``fast``),
+    The fp32 copy (``precise``) is grouped (:mod:`sdfrender_model.grouped_inference`). With a bf16 copy (``fast``),
     every value below ``exact_below`` is recomputed by the fp32 one. Those include the values that place
     marching-cubes vertices (both ends of an edge that crosses zero), so the mesh is the fp32 mesh; bf16's
     error (about 1e-3) only touches values far from the surface, where it cannot flip a sign."""

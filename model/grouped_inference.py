@@ -30,7 +30,7 @@ backward pass costs less than its forward pass. It is computed in the
 forward pass, so nothing per layer is kept for autograd's backward pass (a
 paper-size normal pass of 2^17 points: 90 MB against 677 MB, the same
 gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder`
-evaluates the points in the order given; :class:`model.field.ShapeField`
+evaluates the points in the order given; :class:`sdfrender_model.field.ShapeField`
 sorts them in Morton order first (:func:`morton_order`).
 """
 

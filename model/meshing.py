@@ -11,9 +11,9 @@ points evaluated) only where every corner is within the block diagonal (times
 too). A true SDF is 1-Lipschitz, so in every other block the farthest
 corner's ball, or the balls of all corners, cover the block, which gets their
 sign: the mesh is the one a dense evaluation would give (tested), at a
-fraction of the cost. A field's :meth:`~model.field.ShapeField.meshing_sdf`
+fraction of the cost. A field's :meth:`~sdfrender_model.field.ShapeField.meshing_sdf`
 evaluates in runs of nearby points through the hidden units active in each
-(:mod:`model.grouped_inference`: the same values up to rounding, fewer
+(:mod:`sdfrender_model.grouped_inference`: the same values up to rounding, fewer
 multiply-adds).
 """
 

@@ -28,7 +28,7 @@ def train_precision() -> str:
     """That of the command that made the shipped model (``train --spec scenes/default/default.json --data
     OUT/data --precision bf16``): bf16, fp32 on a CPU that computes no bf16 natively (emulated bf16 is far
     slower)."""
-    from model.field import default_precision
+    from sdfrender_model.field import default_precision
 
     return default_precision()
 
@@ -84,8 +84,8 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
 
 def _retrain(experiment: Path, data: Path, progress: bool) -> None:
     """Train the default spec from scratch as the shipped model was made (resuming a run cut short)."""
-    from model.spec import load_spec
-    from model.training import TrainOptions
+    from sdfrender_model.spec import load_spec
+    from sdfrender_model.training import TrainOptions
     from sdfrender.experiment.training import train_on_dataset
 
     options = TrainOptions(precision=train_precision(), progress=progress,

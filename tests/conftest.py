@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from model.samples import ShapeSamples
+from sdfrender_model.samples import ShapeSamples
 from sdfrender.cli import main
 from sdfrender.data.dataset_layout import DatasetLayout
 from tests.paths import SHARED_DATA, SHIPPED_MESHES

@@ -16,8 +16,9 @@ RANK = {"utils": 0, "data": 1, "render": 2, "experiment": 2, "eval": 3, "demo": 
 
 
 def imports(path: Path) -> set[str]:
-    """The dotted names a file imports (relative imports resolved)."""
-    module = ".".join(path.relative_to(REPO).with_suffix("").parts)
+    """The dotted names a file imports (relative imports resolved; ``model/`` is ``sdfrender_model``)."""
+    parts = path.relative_to(REPO).with_suffix("").parts
+    module = ".".join(("sdfrender_model", *parts[1:]) if parts[0] == "model" else parts)
     return imports_in(path.read_text(), module)
 
 
@@ -100,3 +101,12 @@ def test_the_checker_sees_imports_inside_functions_and_relative_ones():
     found = imports_in(source, "sdfrender.data.probe")
     assert {"sdfrender.eval.report", "sdfrender.render", "sdfrender.render.rigs"} <= found
     assert RANK[layer("sdfrender.eval.report")] > RANK[layer("sdfrender.data.probe")]
+
+
+def test_model_is_imported_only_as_sdfrender_model():
+    """The folder ``model/`` is the package ``sdfrender_model`` (pyproject.toml); an ``import model`` would
+    find a user's own module of that name, or load a second copy of ours from a checkout."""
+    sources = [*REPO.glob("sdfrender/**/*.py"), *REPO.glob("model/**/*.py"), *REPO.glob("tests/**/*.py"), *REPO.glob("bench/*.py")]
+    wrong = [f"{path.relative_to(REPO)} imports {target}" for path in sources for target in imports(path)
+             if target == "model" or target.startswith("model.")]
+    assert not wrong, wrong

@@ -6,9 +6,9 @@ import dataclasses
 
 import torch
 
-from model.network import AutoDecoder
-from model.spec import NetworkSpec, TrainingSpec, spec_from_dict
-from model.training import TrainOptions
+from sdfrender_model.network import AutoDecoder
+from sdfrender_model.spec import NetworkSpec, TrainingSpec, spec_from_dict
+from sdfrender_model.training import TrainOptions
 
 SMALL = NetworkSpec(latent_size=32, hidden=(64,) * 4, latent_in=(2,), dropout=0.0, attention_tokens=4,
                     attention_width=32, attention_heads=2, local_hidden=16)

@@ -40,11 +40,11 @@ def _one_line_warnings():
 
 
 def main(argv: list[str] | None = None) -> int:
-    from model.array_files import ArrayFileError
-    from model.checkpoint import CheckpointError
-    from model.samples import SampleError
-    from model.spec import SpecError
-    from model.training import TrainingError
+    from sdfrender_model.array_files import ArrayFileError
+    from sdfrender_model.checkpoint import CheckpointError
+    from sdfrender_model.samples import SampleError
+    from sdfrender_model.spec import SpecError
+    from sdfrender_model.training import TrainingError
     from sdfrender.data.mesh_loading import MeshError
     from sdfrender.data.prepare import PrepareError
     from sdfrender.data.shape_ids import ShapeIdError

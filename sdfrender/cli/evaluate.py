@@ -33,9 +33,9 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from model.checkpoint import require_checkpoint
-    from model.field import default_precision
-    from model.fitting import FitSpec
+    from sdfrender_model.checkpoint import require_checkpoint
+    from sdfrender_model.field import default_precision
+    from sdfrender_model.fitting import FitSpec
     from sdfrender.eval.evaluate import evaluate
     from sdfrender.experiment.layout import ReconstructionLayout
     from sdfrender.experiment.reconstruct import reconstruct

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from model.fitting import FitSpec
+from sdfrender_model.fitting import FitSpec
 from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
 from sdfrender.data.splits import split_name_argument
 from sdfrender.utils.option_types import integer, number
@@ -45,7 +45,7 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from model.field import default_precision
+    from sdfrender_model.field import default_precision
     from sdfrender.experiment.reconstruct import reconstruct
 
     precision = default_precision() if args.precision == "auto" else args.precision

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.array_files import ArrayFileError, read_npz
+from sdfrender_model.array_files import ArrayFileError, read_npz
 from sdfrender.data.mesh_loading import MeshError, load_mesh
 from sdfrender.data.normalization import Normalization
 from sdfrender.data.sdf_samples import sample_surface

@@ -71,9 +71,9 @@ def _order(row: Row) -> tuple:
 
 
 def read_row(experiment: Path, split: str) -> Row:
-    from model.checkpoint import spec_path
-    from model.network import SDFNetwork
-    from model.spec import load_spec
+    from sdfrender_model.checkpoint import spec_path
+    from sdfrender_model.network import SDFNetwork
+    from sdfrender_model.spec import load_spec
 
     experiment = Path(experiment)
     metrics_file = ExperimentLayout(experiment).metrics

@@ -79,8 +79,8 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
             rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
     from tqdm import tqdm
 
-    from model.checkpoint import checkpoint_path, load_trained
-    from model.field import ShapeField
+    from sdfrender_model.checkpoint import checkpoint_path, load_trained
+    from sdfrender_model.field import ShapeField
     from sdfrender.experiment.shapes import ShapeNotFound
     from sdfrender.render.rigs import load_rig
 

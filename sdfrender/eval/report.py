@@ -139,7 +139,7 @@ def _plots(experiment: Path, metrics: dict) -> str:
 
 
 def _training_loss(experiment: Path) -> dict[str, tuple[list[float], list[float]]]:
-    from model.checkpoint import read_training_log
+    from sdfrender_model.checkpoint import read_training_log
 
     records = read_training_log(experiment)
     points = [(record["epoch"], record["loss"]) for record in records if isinstance(record.get("loss"), (int, float))]
@@ -190,7 +190,7 @@ def _conventions(metrics: dict) -> str:
 
 
 def _provenance(experiment: Path) -> str:
-    from model.checkpoint import spec_path
+    from sdfrender_model.checkpoint import spec_path
 
     spec = spec_path(experiment)
     spec_text = spec.read_text() if spec.is_file() else "(no spec.json)"

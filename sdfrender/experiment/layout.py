@@ -2,9 +2,9 @@
 
 ::
 
-    EXP/spec.json                      the spec trained (model.checkpoint)
-    EXP/checkpoints/latest.pt          network, codes, optimizer, epoch (model.checkpoint)
-    EXP/logs/train.jsonl, tensorboard/ training curves (model.checkpoint)
+    EXP/spec.json                      the spec trained (sdfrender_model.checkpoint)
+    EXP/checkpoints/latest.pt          network, codes, optimizer, epoch (sdfrender_model.checkpoint)
+    EXP/logs/train.jsonl, tensorboard/ training curves (sdfrender_model.checkpoint)
     EXP/dataset.json                   the dataset it was trained on: {"data": <folder>, "split": <name>}
     EXP/reconstructions/<split>/       codes/, meshes/, meshes_original/, reconstruct.json
     EXP/renders/<class>/<id>/<rig>/    sdfrender render
@@ -78,7 +78,7 @@ def experiment_dataset(experiment: Path, data: Path | None) -> DatasetLayout:
 @dataclass(frozen=True)
 class ExperimentLayout:
     """The folders of one experiment that sdfrender's commands write (the model's own files:
-    :mod:`model.checkpoint`)."""
+    :mod:`sdfrender_model.checkpoint`)."""
 
     root: Path
 

@@ -30,7 +30,7 @@ from sdfrender.utils.folder_lock import exclusive_folder
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
                 fit, original_frame: bool = False, progress: bool = True) -> dict:
     """Fit and mesh every shape of ``split``; return the manifest."""
-    from model.checkpoint import load_trained
+    from sdfrender_model.checkpoint import load_trained
 
     trained = model, trained_ids, spec = load_trained(experiment)
     dataset = experiment_dataset(experiment, data)
@@ -49,10 +49,10 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
 def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress) -> dict:
     from tqdm import tqdm
 
-    from model.array_files import read_npz
-    from model.field import ShapeField, default_precision
-    from model.fitting import fit_shape
-    from model.meshing import extract_mesh
+    from sdfrender_model.array_files import read_npz
+    from sdfrender_model.field import ShapeField, default_precision
+    from sdfrender_model.fitting import fit_shape
+    from sdfrender_model.meshing import extract_mesh
 
     model, trained_ids, spec = trained
     manifest = _read_manifest(layout)
@@ -114,14 +114,14 @@ def _read_manifest(layout: ReconstructionLayout) -> dict:
 
 def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
     """A one-shape auto-decoder holding the code (and local MLP) that training learned for ``shape_id``."""
-    from model.network import AutoDecoder
+    from sdfrender_model.network import AutoDecoder
 
     return AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(trained_ids.index(shape_id))).eval()
 
 
 def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:
-    from model.fitting import surface_point_samples
-    from model.samples import read_samples
+    from sdfrender_model.fitting import surface_point_samples
+    from sdfrender_model.samples import read_samples
     from sdfrender.data.surface_samples import read_surface
 
     if source == "sdf":

@@ -14,7 +14,7 @@ class ShapeNotFound(LookupError):
 @dataclass
 class ExperimentShape:
     shape_id: str
-    field: object            # model.field.ShapeField
+    field: object            # sdfrender_model.field.ShapeField
     source: str              # "train" or "reconstructions/<split>"
     gt_mesh: object          # the normalized GT mesh, when at hand: the dataset's file, or (vertices, faces)
     gt_source: str | None    # where the GT mesh came from (for render.json)
@@ -33,9 +33,9 @@ def reconstructed_ids(experiment: Path) -> dict[str, Path]:
 
 def reconstructed_field(trained, code: Path):
     """The field of a fitted code file (``EXP/reconstructions/<split>/codes/...``) around the trained network."""
-    from model.checkpoint import CheckpointError, load_tensors
-    from model.field import ShapeField
-    from model.network import AutoDecoder
+    from sdfrender_model.checkpoint import CheckpointError, load_tensors
+    from sdfrender_model.field import ShapeField
+    from sdfrender_model.network import AutoDecoder
 
     model, _, spec = trained
     state = load_tensors(code, "fitted code file")
@@ -48,8 +48,8 @@ def reconstructed_field(trained, code: Path):
 
 def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape:
     """The field of ``shape_id`` (``<class>/<id>``); ``trained`` = load_trained(experiment) if already loaded."""
-    from model.checkpoint import load_trained
-    from model.field import ShapeField
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
     from sdfrender.experiment.layout import ReconstructError, experiment_dataset
     from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT, shipped_gt_mesh
 

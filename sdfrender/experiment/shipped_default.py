@@ -52,7 +52,7 @@ def copy_slim_experiment(experiment: Path, target: Path) -> None:
 
     import torch
 
-    from model.checkpoint import checkpoint_path, load_tensors, log_path, read_training_log, spec_path
+    from sdfrender_model.checkpoint import checkpoint_path, load_tensors, log_path, read_training_log, spec_path
     from sdfrender.utils.atomic_io import atomic_open
 
     experiment, target = Path(experiment), Path(target)

@@ -14,10 +14,10 @@ from sdfrender.utils.folder_lock import exclusive_folder
 
 def train_on_dataset(spec, data: Path, split: str, out: Path, options) -> dict:
     """Train (or with ``options.resume`` resume) ``spec`` on ``split`` of the dataset ``data`` into
-    ``out``; return :func:`model.training.train`'s summary plus ``shapes`` and ``writer`` (whether this
+    ``out``; return :func:`sdfrender_model.training.train`'s summary plus ``shapes`` and ``writer`` (whether this
     process writes: under torchrun only rank 0 locks the folder, records the dataset and reports)."""
-    from model.samples import SampleError, ShapeSamples
-    from model.training import train
+    from sdfrender_model.samples import SampleError, ShapeSamples
+    from sdfrender_model.training import train
 
     layout = DatasetLayout(Path(data))
     shape_ids = layout.split_shapes(split)

@@ -1,6 +1,6 @@
 """The AttentionSDF family's forward pass written in Dr.Jit with ``drjit.nn`` cooperative vectors.
 
-It reads the tensors of :meth:`model.field.ShapeField.export` (weight norm
+It reads the tensors of :meth:`sdfrender_model.field.ShapeField.export` (weight norm
 folded in, one shape's code) and the network spec, and computes the same
 function as the torch module, for every variant: positional encoding, global
 or locally-conditioned codes, each attention form, the DeepSDF decoder with
@@ -91,7 +91,7 @@ class CoopVecNetwork:
 
     # --- evaluation -----------------------------------------------------------------------------
     def encode(self, points) -> list:
-        """NeRF's gamma(p): (x, y, z, sin(2^i pi p_c) for c, i, cos(...) for c, i), as in model.encoding."""
+        """NeRF's gamma(p): (x, y, z, sin(2^i pi p_c) for c, i, cos(...) for c, i), as in sdfrender_model.encoding."""
         coordinates = [points.x, points.y, points.z]
         if self.frequencies == 0:
             return coordinates

@@ -43,7 +43,7 @@ def smoke_render(resolution: int = 32) -> tuple[float, float]:
 
 def bf16_check() -> Check:
     """The CPU's bf16 units as torch sees them, and the defaults they set (informational)."""
-    from model.field import bf16_units, default_precision
+    from sdfrender_model.field import bf16_units, default_precision
     from sdfrender.render.evaluators import resolve_evaluator
 
     return Check("bf16", True, f"{' and '.join(bf16_units()) or 'none native'}; reconstruct --precision auto is "

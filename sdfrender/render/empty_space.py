@@ -3,7 +3,7 @@
 A learned SDF is only a distance up to its training clamp (0.1 for DeepSDF),
 so plain sphere tracing crosses empty space in steps of at most 0.1, and
 most of a frame's evaluations go to rays that never come near the shape.
-Once per shape, :func:`model.meshing.surface_blocks` classifies 128^3 blocks
+Once per shape, :func:`sdfrender_model.meshing.surface_blocks` classifies 128^3 blocks
 of [-1, 1]^3 from the SDF at their corners, found coarse to fine (corners of
 32^3 blocks first, then of 64^3 and 128^3 blocks only near the surface; the
 same blocks as from 64^3 first, from 2.1-2.3x fewer evaluations on trained
@@ -83,7 +83,7 @@ class EmptySpaceGrid:
                  trusted_distance: float = TRUSTED_DISTANCE, precise_sdf=None) -> "EmptySpaceGrid":
         """``sdf``: (N, 3) float32 numpy points -> (N,) values; with ``precise_sdf`` (the same kind of
         function), ``sdf`` is an approximation of it whose error the grid measures and allows for."""
-        from model.meshing import block_corners, grid_coordinates, surface_blocks
+        from sdfrender_model.meshing import block_corners, grid_coordinates, surface_blocks
 
         found = surface_blocks(sdf, blocks, safety, coarse_blocks, trusted_distance)
         value_error, evaluations = 0.0, found.evaluations

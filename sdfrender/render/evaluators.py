@@ -12,7 +12,7 @@ hits and computes normals with ``precise=True``.
   loop (zero-copy arrays; ``dr.wrap`` for the reverse-mode normal pass).
   Its fp32 field evaluates each call's points in Morton order, each run of
   them through only the hidden units that can be active somewhere in it
-  (:mod:`model.grouped_inference`; the same values up to rounding).
+  (:mod:`sdfrender_model.grouped_inference`; the same values up to rounding).
 - ``torch-bf16``: the same, marching in a bf16 copy of the network (AMX where the CPU has it),
   with fp32 refinement and normals; it measures its largest bf16 error near
   the surface (``march_error``), which widens the tracer's precise band if need be.
@@ -71,7 +71,7 @@ class AnalyticTorus(SDFEvaluator):
 
 
 class TorchEvaluator(SDFEvaluator):
-    """A :class:`model.field.ShapeField` evaluated by torch in chunks; marching in fp32 or bf16.
+    """A :class:`sdfrender_model.field.ShapeField` evaluated by torch in chunks; marching in fp32 or bf16.
 
     It evaluates inference copies of the field (weight norm folded; a bf16
     copy for marching), so no weight is recomputed or cast per call, in
@@ -105,7 +105,7 @@ class TorchEvaluator(SDFEvaluator):
         paper-size DeepSDF took 47 s from its bf16 copy, torch's 8.6 s from fp32, in one run). The grid
         steers the walk, so grazing rays' images depend on it: renders meant to match on every CPU (visual
         regression) build it in fp32."""
-        from model.field import bf16_units
+        from sdfrender_model.field import bf16_units
 
         if self.portable or not bf16_units():
             return self.precise_field
@@ -166,7 +166,7 @@ def resolve_evaluator(name: str) -> str:
 
 def has_amx() -> bool:
     """Whether the CPU has AMX tiles, where bf16 matmuls run several times faster than fp32."""
-    from model.field import bf16_units
+    from sdfrender_model.field import bf16_units
 
     return "AMX" in bf16_units()
 
@@ -179,7 +179,7 @@ def make_evaluator(name: str, field, portable: bool = False):
     if name == "torch":
         return TorchEvaluator(field, portable=portable)
     if name == "torch-bf16":
-        from model.field import bf16_units
+        from sdfrender_model.field import bf16_units
 
         if not bf16_units():
             warnings.warn("torch-bf16: this CPU has no native bf16 (AVX-512 BF16 or AMX), so torch emulates it, "

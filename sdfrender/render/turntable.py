@@ -52,7 +52,7 @@ class RenderError(ValueError):
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views), fewer where they would be more than the tracer's
 # wavefront_rays (TraceSettings): the last rays of every frame share the network's calls, and the more points a call
-# holds, the more compact its runs and the fewer units each multiplies (model.grouped_inference). The
+# holds, the more compact its runs and the fewer units each multiplies (sdfrender_model.grouped_inference). The
 # same images; a 24-frame paper-size turntable traced whole took 0.46 of the dense multiply-adds against
 # 0.51 in groups of 4, and frames were 1.03-1.24x faster (the shipped model's 1.02-1.33x; bench/HISTORY.md)
 FRAMES_PER_TRACE = 24
@@ -217,13 +217,13 @@ def render_fingerprint(rig: Rig, field, gt_mesh, evaluator: str, label: str, smo
 
 
 def source_digest(packages: tuple[Path, ...] | None = None) -> str:
-    """A digest of the Python source in ``packages`` (folders; by default the ``sdfrender`` and ``model``
+    """A digest of the Python source in ``packages`` (folders; by default the ``sdfrender`` and ``sdfrender_model``
     packages, the code an image depends on): a change to the tracer or the network that leaves sdfrender's
     version as it was still renders every frame again."""
-    import model
+    import sdfrender_model
 
     digest = hashlib.sha256()
-    for package in packages or (Path(__file__).parents[1], Path(model.__file__).parent):
+    for package in packages or (Path(__file__).parents[1], Path(sdfrender_model.__file__).parent):
         for path in sorted(package.rglob("*.py")):
             digest.update(path.relative_to(package.parent).as_posix().encode())
             digest.update(path.read_bytes())

@@ -19,7 +19,7 @@ from typing import IO, Iterator
 import numpy as np
 
 TEMP_MARK = ".tmp-"
-# <stem>.tmp-<pid><suffix> (temporary_path) and <name>.tmp-<pid> (model.checkpoint.atomic_write)
+# <stem>.tmp-<pid><suffix> (temporary_path) and <name>.tmp-<pid> (sdfrender_model.checkpoint.atomic_write)
 TEMPORARY_NAME = re.compile(re.escape(TEMP_MARK) + r"[0-9]+(\.[A-Za-z0-9]+)?$")
 
 

@@ -61,7 +61,7 @@ def test_a_second_demo_run_reuses_everything(demo):
 
 def test_the_demo_records_the_empty_space_grid_it_traced_with(demo):
     """render.json names the grid's cost and the error of its values (bf16 where the CPU computes bf16)."""
-    from model.field import bf16_units
+    from sdfrender_model.field import bf16_units
 
     render = demo / "experiment" / "eval" / "renders" / "cc0" / "spot" / "render.json"
     grid = json.loads(render.read_text())["empty_space_grid"]

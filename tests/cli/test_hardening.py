@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import CheckpointError, checkpoint_path, load_tensors, log_path, read_training_log
-from model.samples import SampleError, read_samples
-from model.training import train
+from sdfrender_model.checkpoint import CheckpointError, checkpoint_path, load_tensors, log_path, read_training_log
+from sdfrender_model.samples import SampleError, read_samples
+from sdfrender_model.training import train
 from sdfrender.utils.atomic_io import stale_temporaries
 from sdfrender.cli import main
 from sdfrender.utils.folder_lock import FolderBusy, exclusive_folder
@@ -278,13 +278,13 @@ def test_every_spec_key_refuses_invalid_values_in_one_line_before_any_output(tmp
                 one_error_line(capsys, f"{section}.{key}")
                 assert not out.exists()
             checked.add(key)
-    from model.spec import NetworkSpec, TrainingSpec
+    from sdfrender_model.spec import NetworkSpec, TrainingSpec
 
     assert checked == {field for kind in (NetworkSpec, TrainingSpec) for field in kind.__dataclass_fields__}
 
 
 def test_attention_settings_must_divide_in_attention_specs():
-    from model.spec import SpecError, spec_from_dict
+    from sdfrender_model.spec import SpecError, spec_from_dict
 
     with pytest.raises(SpecError, match="network.attention_tokens"):
         spec_from_dict({"network": {"latent_size": 16, "attention": "self", "attention_tokens": 3}})
@@ -681,12 +681,12 @@ def test_a_truncated_checkpoint_says_how_to_start_over(four_shapes, tmp_path, ca
 
 
 def test_ctrl_c_in_train_says_to_resume(four_shapes, tmp_path, capsys, monkeypatch):
-    import model.training
+    import sdfrender_model.training
 
     def interrupted(*_):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(model.training, "_train", interrupted)
+    monkeypatch.setattr(sdfrender_model.training, "_train", interrupted)
     _, layout = four_shapes
     assert main(["train", "--spec", "deepsdf-cpu", "--data", str(layout.root), "--out", str(tmp_path), "--quiet"]) == 130
     one_error_line(capsys, "interrupted", "--resume")

@@ -6,7 +6,7 @@ import csv
 import json
 import shutil
 
-from model.spec import SHIPPED_SPECS, load_spec
+from sdfrender_model.spec import SHIPPED_SPECS, load_spec
 from sdfrender.cli import main
 from sdfrender.eval.compare import COLUMNS, variant_name
 

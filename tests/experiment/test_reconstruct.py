@@ -11,13 +11,13 @@ import pytest
 import torch
 import trimesh
 
-import model.meshing
+import sdfrender_model.meshing
 import sdfrender.experiment.reconstruct
-from model.checkpoint import load_trained
-from model.fitting import FitSpec, fit_shape, surface_point_samples
-from model.network import SDFNetwork
-from model.spec import spec_from_dict
-from model.training import train
+from sdfrender_model.checkpoint import load_trained
+from sdfrender_model.fitting import FitSpec, fit_shape, surface_point_samples
+from sdfrender_model.network import SDFNetwork
+from sdfrender_model.spec import spec_from_dict
+from sdfrender_model.training import train
 from sdfrender.cli import main
 from sdfrender.eval.mesh_metrics import METRIC_NAMES
 from sdfrender.data.normalization import Normalization
@@ -96,14 +96,14 @@ def test_reconstruct_from_points_and_in_the_original_frame(trained, four_shapes,
 
 def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path, monkeypatch, capsys):
     experiment, samples = trained
-    real = model.meshing.extract_mesh
+    real = sdfrender_model.meshing.extract_mesh
     calls = []
 
     def second_is_empty(sdf, resolution=256, **kwargs):
         calls.append(1)
         return real(lambda p: np.full(len(p), 0.5, np.float32) if len(calls) == 2 else sdf(p), resolution, **kwargs)
 
-    monkeypatch.setattr(model.meshing, "extract_mesh", second_is_empty)
+    monkeypatch.setattr(sdfrender_model.meshing, "extract_mesh", second_is_empty)
     out = copy_trained(experiment, tmp_path / "exp")
     assert main(["reconstruct", str(out), *FAST]) == 1
     assert "no surface found" in capsys.readouterr().err

@@ -1,13 +1,13 @@
-"""Inference in runs of nearby points through the units active in each (model.grouped_inference)."""
+"""Inference in runs of nearby points through the units active in each (sdfrender_model.grouped_inference)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from model.field import ShapeField
-from model import grouped_inference
-from model.grouped_inference import GroupedDecoder, morton_order
+from sdfrender_model.field import ShapeField
+from sdfrender_model import grouped_inference
+from sdfrender_model.grouped_inference import GroupedDecoder, morton_order
 from tests.tiny_models import VARIANTS, build
 
 

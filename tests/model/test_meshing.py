@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.meshing import extract_mesh
+from sdfrender_model.meshing import extract_mesh
 from sdfrender.eval.mesh_metrics import largest_vertex_gap, mesh_metrics
 
 
@@ -48,7 +48,7 @@ def test_surface_blocks_keep_every_block_the_surface_passes_through(coarse_block
     a sphere's surface crosses is called empty, not even for a speck inside one block whose corners
     all lie outside it; each coarser level saves evaluations (at 32^3 blocks only the test of all
     corners beyond 1.5 half-diagonals, 0.081, stays within 0.1)."""
-    from model.meshing import grid_coordinates, surface_blocks
+    from sdfrender_model.meshing import grid_coordinates, surface_blocks
 
     centre, blocks = np.asarray(centre), 128
     low = grid_coordinates(blocks)[:-1]
@@ -67,7 +67,7 @@ def test_surface_blocks_keep_every_block_the_surface_passes_through(coarse_block
 def test_every_corner_of_a_block_that_may_hold_surface_is_an_evaluated_value(coarse_blocks):
     """The renderer bounds free space inside such blocks from their corner values, so none of them may be
     a coarse level's stand-in; values beyond the trusted distance are clipped to it."""
-    from model.meshing import grid_coordinates, surface_blocks
+    from sdfrender_model.meshing import grid_coordinates, surface_blocks
 
     blocks, seen = 64, []
     exact = sphere(0.6, (0.1, -0.05, 0.0))
@@ -100,12 +100,12 @@ def test_no_surface_is_a_result_not_a_crash():
 
 def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
     """Meshing's fp32 field evaluates in runs of nearby points through the units active in each (fewer
-    multiply-adds, model.grouped_inference); the mesh is the whole network's up to rounding."""
+    multiply-adds, sdfrender_model.grouped_inference); the mesh is the whole network's up to rounding."""
     import torch
 
-    from model.checkpoint import load_trained
-    from model.field import ShapeField
-    from model.grouped_inference import GroupedDecoder
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
+    from sdfrender_model.grouped_inference import GroupedDecoder
     from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
@@ -121,8 +121,8 @@ def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
 def test_bf16_meshing_gives_the_fp32_mesh_of_a_trained_model():
     """Meshing in bf16 with the values near the surface recomputed in fp32 (what reconstruct
     does) places every vertex where fp32 meshing does; bf16 alone does not."""
-    from model.checkpoint import load_trained
-    from model.field import ShapeField
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
     from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())

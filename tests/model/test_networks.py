@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.decoder import _native_bf16
-from model.encoding import PositionalEncoding
-from model.field import BF16_BATCH_MULTIPLE, ShapeField
-from model.network import AutoDecoder
-from model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
+from sdfrender_model.decoder import _native_bf16
+from sdfrender_model.encoding import PositionalEncoding
+from sdfrender_model.field import BF16_BATCH_MULTIPLE, ShapeField
+from sdfrender_model.network import AutoDecoder
+from sdfrender_model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
 from tests.tiny_models import VARIANTS, build
 
 NEEDS_FUSED_LINEAR = pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None,
@@ -115,7 +115,7 @@ def test_exported_weights_reproduce_the_decoder():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_relu_dropout_drops_the_given_fraction_and_leaves_the_scale_to_the_next_layer(dtype):
-    from model.dropout import ReluDropout
+    from sdfrender_model.dropout import ReluDropout
 
     relu_dropout = ReluDropout(0.2)
     x = torch.randn(256, 1024, dtype=dtype, requires_grad=True)
@@ -168,7 +168,7 @@ def test_decoder_with_dropout_matches_the_usual_formulation():
 @NEEDS_FUSED_LINEAR
 @pytest.mark.skipif(not _native_bf16(), reason="no native bf16 on this CPU: oneDNN has no fused bf16 call here")
 def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values(monkeypatch):
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     field = ShapeField(build("pe"), 1).for_inference(torch.bfloat16)
     calls = []
@@ -186,7 +186,7 @@ def test_bf16_inference_fuses_bias_and_relu_into_the_matmul_with_the_same_values
 def test_bf16_inference_takes_the_plain_matmul_where_the_cpu_lacks_native_bf16(monkeypatch):
     """On an AVX2-only CPU oneDNN cannot build its fused bf16 call (it raises); bf16 inference there takes
     the plain matmul and ReLU, with the values of fp32 up to bf16 rounding."""
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     fused = decoder._LINEAR_POINTWISE
 
@@ -207,7 +207,7 @@ def test_bf16_inference_takes_the_plain_matmul_where_the_cpu_lacks_native_bf16(m
 @NEEDS_FUSED_LINEAR
 @pytest.mark.parametrize("faster", [True, False])
 def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch, faster):
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     field = ShapeField(build("pe"), 1).for_inference(torch.float32)
     calls, timed = [], []
@@ -228,7 +228,7 @@ def test_fp32_inference_fuses_bias_and_relu_where_that_is_the_faster(monkeypatch
 @NEEDS_FUSED_LINEAR
 @pytest.mark.parametrize("variant", ["deepsdf", "pe", "self_pe", "local"])
 def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, variant):
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     model = build(variant)
@@ -258,7 +258,7 @@ def test_fused_inference_layers_give_the_gradients_of_autograd(monkeypatch, vari
 
 @NEEDS_FUSED_LINEAR
 def test_second_derivatives_through_fused_inference_layers_raise(monkeypatch):
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     field = ShapeField(build("deepsdf"), 1).for_inference(torch.float32)
@@ -270,7 +270,7 @@ def test_second_derivatives_through_fused_inference_layers_raise(monkeypatch):
 
 @NEEDS_FUSED_LINEAR
 def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     monkeypatch.setattr(decoder, "_fused_is_faster", lambda dtype, shape: True)
     calls = []
@@ -279,12 +279,12 @@ def test_bf16_autocast_keeps_its_own_matmuls_in_a_frozen_network(monkeypatch):
     field.model.requires_grad_(False)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         values = field(points(64).requires_grad_(True))
-    assert not calls and values.dtype == torch.bfloat16  # fitting in bf16 stays bf16 (model.fitting)
+    assert not calls and values.dtype == torch.bfloat16  # fitting in bf16 stays bf16 (sdfrender_model.fitting)
 
 
 @NEEDS_FUSED_LINEAR
 def test_the_fused_layer_choice_is_timed_once_per_shape():
-    import model.decoder as decoder
+    import sdfrender_model.decoder as decoder
 
     decoder._fused_is_faster.cache_clear()
     choice = decoder._fused_is_faster(torch.float32, (64, 64))
@@ -308,10 +308,10 @@ def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(
 
 
 def test_bf16_inference_does_not_round_the_points():
-    """bf16 inference multiplies the encoded point in fp32 precision (model.encoding.finer_point):
+    """bf16 inference multiplies the encoded point in fp32 precision (sdfrender_model.encoding.finer_point):
     near the surface of the shipped trained model its error against fp32 is well below that of the
     same bf16 field given points rounded to bf16, which move by up to 2e-3 at a coordinate of 0.5."""
-    from model.checkpoint import load_trained
+    from sdfrender_model.checkpoint import load_trained
     from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
 
     model, _, _ = load_trained(SHIPPED_EXPERIMENT)

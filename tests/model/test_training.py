@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
-from model.network import SDFNetwork
-from model.samples import SampleError, ShapeSamples
-from model.spec import SpecError, load_spec, spec_from_dict
-from model.training import TrainingError, train
+from sdfrender_model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
+from sdfrender_model.network import SDFNetwork
+from sdfrender_model.samples import SampleError, ShapeSamples
+from sdfrender_model.spec import SpecError, load_spec, spec_from_dict
+from sdfrender_model.training import TrainingError, train
 from sdfrender.cli import main
 from tests.tiny_models import TINY_NETWORK, TINY_TRAINING, quiet, spec
 
@@ -77,9 +77,9 @@ def test_bf16_autocast_trains(four_shapes, tmp_path):
 def test_bf16_training_warns_where_the_cpu_computes_no_bf16_natively(four_shapes, tmp_path, monkeypatch, units):
     import warnings
 
-    import model.training
+    import sdfrender_model.training
 
-    monkeypatch.setattr(model.training, "bf16_units", lambda: units)
+    monkeypatch.setattr(sdfrender_model.training, "bf16_units", lambda: units)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         train(spec(training={"epochs": 1}), four_shapes[0], tmp_path, quiet(precision="bf16"))

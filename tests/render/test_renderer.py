@@ -11,9 +11,9 @@ import torch
 
 mi = pytest.importorskip("mitsuba")
 
-from model.field import ShapeField  # noqa: E402
-from model.network import AutoDecoder  # noqa: E402
-from model.spec import NetworkSpec, resolve_spec  # noqa: E402
+from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.network import AutoDecoder  # noqa: E402
+from sdfrender_model.spec import NetworkSpec, resolve_spec  # noqa: E402
 from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
 from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender.render.depth_normals import DepthNormals  # noqa: E402
@@ -196,13 +196,13 @@ def test_the_torch_evaluators_build_their_grids_in_bf16_only_where_the_cpu_compu
     that it emulates bf16; always from fp32 for portable renders."""
     import warnings
 
-    import model.field
+    import sdfrender_model.field
     from sdfrender.render.evaluators import TorchEvaluator, make_evaluator
 
     field = random_field(resolve_spec("deepsdf-cpu").network)
     points = np.random.default_rng(0).uniform(-1, 1, (1000, 3)).astype(np.float32)
     for units, bf16 in ((["AVX-512 BF16"], True), ([], False)):
-        monkeypatch.setattr(model.field, "bf16_units", lambda: units)
+        monkeypatch.setattr(sdfrender_model.field, "bf16_units", lambda: units)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             evaluators = TorchEvaluator(field), make_evaluator("torch-bf16", field)
@@ -220,7 +220,7 @@ def test_the_torch_evaluators_build_their_grids_in_bf16_only_where_the_cpu_compu
 def test_the_corner_bound_changes_nothing_but_the_cost(shape):
     """With the corner values hidden (zero: no bound) rays evaluate the SDF as soon as they reach a block
     that may hold surface; with them, the same image from fewer evaluations."""
-    from model.meshing import surface_blocks
+    from sdfrender_model.meshing import surface_blocks
     from sdfrender.render.empty_space import EmptySpaceGrid
     from sdfrender.render.evaluators import evaluate_numpy
 
@@ -725,12 +725,12 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
     import shutil
     from pathlib import Path
 
-    import model
+    import sdfrender_model
     import sdfrender
     import sdfrender.render.turntable
 
     packages = []
-    for package in (Path(sdfrender.__file__).parent, Path(model.__file__).parent):
+    for package in (Path(sdfrender.__file__).parent, Path(sdfrender_model.__file__).parent):
         packages.append(shutil.copytree(package, tmp_path / package.name, ignore=shutil.ignore_patterns("__pycache__")))
     copies = tuple(packages)
     assert sdfrender.render.turntable.source_digest(copies) == sdfrender.render.turntable.source_digest()

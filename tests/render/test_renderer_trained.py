@@ -7,9 +7,9 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
-from model.checkpoint import load_trained  # noqa: E402
-from model.field import ShapeField  # noqa: E402
-from model.meshing import extract_mesh  # noqa: E402
+from sdfrender_model.checkpoint import load_trained  # noqa: E402
+from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.meshing import extract_mesh  # noqa: E402
 from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
 from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
@@ -106,11 +106,11 @@ def test_normals_taken_in_batches_give_the_images_of_one_pass(spot, renders, mon
 
 def test_grouped_inference_in_the_torch_evaluator_changes_no_image(spot, renders):
     """The torch evaluator's fp32 field evaluates each call's points in runs of nearby points through the
-    units active in each (model.grouped_inference); traced with the whole field on the same grid, the
+    units active in each (sdfrender_model.grouped_inference); traced with the whole field on the same grid, the
     images agree up to the rounding that moves where refinement stops."""
     import torch
 
-    from model.grouped_inference import GroupedDecoder
+    from sdfrender_model.grouped_inference import GroupedDecoder
 
     rig = load_rig("turntable")
     renderer = ShapeRenderer(rig, spot, evaluator="torch")

@@ -57,8 +57,8 @@ def gt_meshes(tmp_path_factory, shipped_meshes):
 
 
 def shape_field(experiment: Path, shape_id: str, mutate=None):
-    from model.checkpoint import load_trained
-    from model.field import ShapeField
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
 
     model, shape_ids, _ = load_trained(experiment)
     if mutate is not None:
@@ -193,7 +193,7 @@ def test_mutation_weights_perturbed_by_one_percent_is_caught(renders):
 
 def test_mutation_a_lost_positional_encoding_frequency_is_caught(renders, monkeypatch):
     """L = 3 -> 2 in the encoding code, with the trained weights: the top band's inputs become constants."""
-    from model.encoding import PositionalEncoding
+    from sdfrender_model.encoding import PositionalEncoding
 
     build = PositionalEncoding.__init__
 
@@ -249,7 +249,7 @@ def test_mutation_a_corrupted_reference_region_is_caught(renders, tmp_path):
 def test_sdfrender_regress_stores_compares_and_catches_perturbed_weights(tmp_path, capsys):
     import shutil
 
-    from model.checkpoint import checkpoint_path, load_trained
+    from sdfrender_model.checkpoint import checkpoint_path, load_trained
     from sdfrender.cli import main
 
     experiment = tmp_path / "experiment"

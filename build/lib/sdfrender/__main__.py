@@ -1,0 +1,3 @@
+from sdfrender.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,32 @@
+"""``sdfrender compare``: the ablation table of evaluated experiments (sdfrender.eval.compare)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sdfrender.cli.common import EXIT_OK
+from sdfrender.data.splits import split_name_argument
+
+
+def add_parser(commands) -> None:
+    comparer = commands.add_parser(
+        "compare", help="the ablation table (the AttentionSDF paper's Table 2) of evaluated experiments",
+        description="One row per experiment, named by its spec's variant and ordered as in the paper's Table 2; "
+        "chamfer mean and median, the other mesh metrics and the image metrics from each EXP/eval/metrics.json of "
+        "the split. Writes compare.md, compare.csv, compare.html (with bar plots) and chamfer.svg into --out.",
+    )
+    comparer.add_argument("experiments", type=Path, nargs="+", help="evaluated experiment folders")
+    comparer.add_argument("--split", default="test", type=split_name_argument,
+                          help="the split all of them were evaluated on (default: test)")
+    comparer.add_argument("--out", type=Path, default=Path("compare"), help="output folder (default: compare)")
+    comparer.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sdfrender.eval.compare import compare
+
+    compare(args.experiments, args.split, args.out)
+    print((args.out / "compare.md").read_text(), end="")
+    print(f"table and plots in {args.out}: compare.md, compare.csv, compare.html, chamfer.svg")
+    return EXIT_OK

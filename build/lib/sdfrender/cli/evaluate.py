@@ -1,0 +1,67 @@
+"""``sdfrender evaluate``: mesh and image metrics of a split's reconstructions and the report (sdfrender.eval.evaluate)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, report_reconstruction
+from sdfrender.data.splits import split_name_argument
+from sdfrender.experiment.layout import ExperimentLayout
+from sdfrender.render.turntable import DEFAULT_EVALUATOR
+
+
+def add_parser(commands) -> None:
+    evaluator = commands.add_parser(
+        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/metrics.json, metrics.csv, report.html",
+        description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
+        "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
+        "EXP/eval/renders/ and reused by later runs), written to EXP/eval/metrics.json, metrics.csv and report.html. "
+        "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: docs/metrics.md.",
+    )
+    evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
+    evaluator.add_argument("--split", default="test", type=split_name_argument,
+                           help="split of the dataset whose reconstructions to evaluate (default: test)")
+    evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
+    evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
+    evaluator.add_argument("--evaluator", **evaluator_option(), default=DEFAULT_EVALUATOR,
+                           help=f"SDF evaluator of the tracer, as for render (default: {DEFAULT_EVALUATOR})")
+    evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
+    evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
+    evaluator.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sdfrender_model.checkpoint import require_checkpoint
+    from sdfrender_model.field import default_precision
+    from sdfrender_model.fitting import FitSpec
+    from sdfrender.eval.evaluate import evaluate
+    from sdfrender.experiment.layout import ReconstructionLayout
+    from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.render.backend import use_backend
+    from sdfrender.render.rigs import load_rig
+
+    require_checkpoint(args.experiment)  # before offering to reconstruct
+    load_rig(args.rig)  # a bad rig is refused before any work
+    if not args.no_images:
+        use_backend("auto")
+    if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
+        print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
+              "defaults first", file=sys.stderr)
+        fit = FitSpec(precision=default_precision())
+        manifest = reconstruct(args.experiment, args.split, args.data, "sdf", RECONSTRUCT_RESOLUTION, fit,
+                               progress=not args.quiet)
+        report_reconstruction(args.experiment, args.split, manifest)
+    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
+                      rig=args.rig, progress=not args.quiet)
+    eval_folder = ExperimentLayout(args.experiment).eval
+    print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {eval_folder / 'metrics.json'}, "
+          f"report: {eval_folder / 'report.html'}")
+    for name, values in report["summary"].items():
+        if values["mean"] is not None:
+            print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
+    for shape_id, entry in report["shapes"].items():
+        if entry["status"] != "ok":
+            print(f"  failed: {entry.get('error') or shape_id}", file=sys.stderr)
+    return EXIT_FAILURES if report["shapes_failed"] or not report["shapes_ok"] else EXIT_OK

@@ -1,0 +1,2 @@
+"""Evaluation: mesh metrics, ``evaluate`` and its report, ``compare``, visual regression. Imports
+``render``, ``experiment``, ``data``, ``utils`` and ``model``."""

@@ -1,0 +1,142 @@
+"""``sdfrender evaluate``: mesh and image metrics of a split's reconstructions against the ground truth.
+
+Mesh metrics compare each reconstruction's marching-cubes mesh with the
+dataset's surface samples (:mod:`sdfrender.eval.mesh_metrics`). Image metrics
+compare the sphere-traced reconstructed SDF with Mitsuba's render of the
+dataset's GT mesh over the fixed views of the ``evaluation`` rig
+(:mod:`sdfrender.render.image_metrics`); those renders are kept in
+``EXP/eval/renders/<class>/<id>/``. Writes ``EXP/eval/metrics.json``
+(conventions, summary mean and median per metric over the reconstructed
+shapes, counts, and one entry per shape, failures included) and
+``EXP/eval/metrics.csv`` (one row per shape) and ``EXP/eval/report.html``
+(:mod:`sdfrender.eval.report`). A shape whose files are missing or unreadable
+fails alone, with its reason; the three outputs are all made before any is
+written, so a run that stops leaves the previous complete set.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sdfrender.data.surface_samples import read_surface
+from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
+from sdfrender.eval.report import report_page
+from sdfrender.experiment.layout import ExperimentLayout, ReconstructError, ReconstructionLayout, experiment_dataset
+from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
+from sdfrender.render.rigs import load_rig
+from sdfrender.utils.atomic_io import atomic_open, write_json
+from sdfrender.utils.folder_lock import exclusive_folder
+
+CONVENTIONS = {
+    "frame": "unit-sphere frame of each ground-truth shape (DeepSDF normalization)",
+    "points": "area-weighted samples of the reconstruction vs the dataset's surface samples",
+    "chamfer_deepsdf": "mean squared NN distance pred->gt plus gt->pred (a sum), x1000",
+    "chamfer_l1": "0.5 * (mean NN distance pred->gt + gt->pred), unit-sphere units",
+    "normal_consistency": "0.5 * (mean |n_pred . n_gt(nn)| + gt->pred), 0..1",
+    "fscore@t": "harmonic mean of precision (pred within t of gt) and recall (gt within t of pred), t in unit-sphere units",
+    "image metrics": "per view of the 'evaluation' rig (pixel-centre rays), then the mean over views: silhouette_iou; on "
+                     "pixels hit in both: depth_abs_mean and depth_rmse (ray distance, unit-sphere units), normal angles in "
+                     "degrees (mean, median) and the fractions within 11.25/22.5/30 degrees; GT normals are the mesh's "
+                     "triangle normals facing the camera",
+}
+
+
+def evaluate(experiment: Path, split: str, data: Path | None = None, points: int = 30000, seed: int = 0,
+             images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True) -> dict:
+    layout = ReconstructionLayout(Path(experiment), split)
+    if not layout.manifest.is_file():
+        raise ReconstructError(f"{experiment}: no reconstructions of split {split!r}; run 'sdfrender reconstruct {experiment} --split {split}' first")
+    try:
+        reconstructions = json.loads(layout.manifest.read_text())["shapes"]
+        if not isinstance(reconstructions, dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
+    dataset = experiment_dataset(experiment, data)
+    if images:
+        rig_used = load_rig(rig)  # a bad rig is refused before any work
+    out = ExperimentLayout(Path(experiment)).eval
+    with exclusive_folder(out, "evaluate"):
+        shapes = {}
+        for shape_id, record in sorted(reconstructions.items()):
+            if not isinstance(record, dict) or record.get("status") != "ok":
+                error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
+                shapes[shape_id] = {"status": "failed", "error": error}
+                continue
+            rng = np.random.default_rng(seed)
+            try:
+                predicted = read_surface(layout.mesh(shape_id), points, rng)
+                truth = read_surface(dataset.surface(shape_id), points, rng)
+            except (OSError, ValueError) as error:  # MeshError, ShapeIdError: this shape alone fails
+                shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
+                continue
+            shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
+        if images:
+            _add_image_metrics(layout, dataset, shapes, evaluator, rig_used, progress)
+        scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
+        names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
+        summary = {name: _summary([entry[name] for entry in scored]) for name in names}
+        report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
+                  "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
+        if images:
+            report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
+        page = report_page(Path(experiment), report)  # made first: a failure here leaves the old outputs
+        write_json(out / "metrics.json", report)
+        with atomic_open(out / "metrics.csv", "w") as handle:
+            handle.write(_csv(shapes))
+        with atomic_open(out / "report.html", "w") as handle:
+            handle.write(page)
+    return report
+
+
+def _summary(values: list[float]) -> dict[str, float]:
+    finite = [value for value in values if value is not None and np.isfinite(value)]
+    return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
+
+
+def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig, progress: bool) -> None:
+    """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image
+    metrics, or fail the shape whose code or GT mesh is missing or unreadable. A shape's render is kept
+    while its code, the network, the GT, rig and evaluator are the same
+    (:func:`~sdfrender.render.turntable.render_turntable` resumes)."""
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender.experiment.shapes import reconstructed_field
+    from sdfrender.render.turntable import render_turntable
+
+    trained = load_trained(layout.experiment)
+    for shape_id, entry in shapes.items():
+        if entry["status"] != "ok":
+            continue
+        code, gt_mesh = layout.code(shape_id), dataset.mesh(shape_id)
+        missing = [path for path in (code, gt_mesh) if not path.is_file()]
+        if missing:
+            shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {missing[0]} is missing"}
+            continue
+        out = ExperimentLayout(layout.experiment).eval_renders(shape_id)
+        try:
+            report = render_turntable(rig, out, reconstructed_field(trained, code), gt_mesh, evaluator, label=shape_id,
+                                      progress=progress)
+        except ValueError as error:  # CheckpointError, RenderError: this shape alone fails
+            shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
+            continue
+        entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def _csv(shapes: dict) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    names = [*METRIC_NAMES, *IMAGE_METRIC_NAMES]
+    writer.writerow(["shape_id", "status", *names, "error"])
+    for shape_id, entry in shapes.items():
+        writer.writerow([shape_id, entry["status"], *("" if entry.get(name) is None else entry[name] for name in names),
+                         entry.get("error", "")])
+    return buffer.getvalue()

@@ -1,0 +1,131 @@
+"""``sdfrender reconstruct``: fit codes to the shapes of a split with the network frozen, and mesh them.
+
+Outputs, per split, in ``EXP/reconstructions/<split>/``:
+``codes/<class>/<id>.pt`` (the fitted codes' state and the fit's losses),
+``meshes/<class>/<id>.ply`` (unit-sphere frame; ``--original-frame`` also
+writes ``meshes_original/`` in the mesh's input frame) and
+``reconstruct.json`` (per shape: status or error, seconds for fit and mesh,
+SDF evaluations used by meshing and by a dense grid). Every file is written
+atomically and finished shapes are skipped, so a run resumes; temporaries of
+an interrupted run are removed. One process writes a split's folder at a time.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sdfrender.data.dataset_layout import DatasetLayout
+from sdfrender.data.normalization import Normalization
+from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, experiment_dataset
+from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
+from sdfrender.utils.folder_lock import exclusive_folder
+
+
+def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
+                fit, original_frame: bool = False, progress: bool = True) -> dict:
+    """Fit and mesh every shape of ``split``; return the manifest."""
+    from sdfrender_model.checkpoint import load_trained
+
+    trained = model, trained_ids, spec = load_trained(experiment)
+    dataset = experiment_dataset(experiment, data)
+    shape_ids = dataset.split_shapes(split)
+    untrained = sorted(set(shape_ids) - set(trained_ids))
+    if source == "learned" and untrained:
+        raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
+                               f"was not trained on, e.g. {', '.join(untrained[:3])}")
+    layout = ReconstructionLayout(Path(experiment), split)
+    with exclusive_folder(layout.root, "reconstruct"):
+        for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
+            temporary.unlink()
+        return _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress)
+
+
+def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress) -> dict:
+    from tqdm import tqdm
+
+    from sdfrender_model.array_files import read_npz
+    from sdfrender_model.field import ShapeField, default_precision
+    from sdfrender_model.fitting import fit_shape
+    from sdfrender_model.meshing import extract_mesh
+
+    model, trained_ids, spec = trained
+    manifest = _read_manifest(layout)
+    settings = {"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}
+    if manifest.get("settings", settings) != settings:
+        raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
+    manifest["settings"] = settings
+    precision = fit.precision if fit is not None else default_precision()
+    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split}", unit="shape", disable=not progress, file=sys.stderr)
+    for shape_id in bar:
+        if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
+            continue
+        record = {"status": "ok"}
+        start = time.perf_counter()
+        try:
+            normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
+                if original_frame else None
+            samples = None if source == "learned" else _fit_samples(dataset, shape_id, source)
+        except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
+            manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
+            bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
+            write_json(layout.manifest, manifest)
+            continue
+        if samples is None:
+            fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
+        else:
+            fitted, losses = fit_shape(model.network, spec.training, *samples, fit)
+        fitted_at = time.perf_counter()
+        with atomic_open(layout.code(shape_id)) as handle:
+            torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
+        mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
+        record.update(fit_loss=losses[-1] if losses else None, fit_seconds=round(fitted_at - start, 2),
+                      mesh_seconds=round(time.perf_counter() - fitted_at, 2),
+                      evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
+        if mesh.ok:
+            write_ply(layout.mesh(shape_id), mesh.vertices, mesh.faces)
+            if normalization is not None:
+                write_ply(layout.mesh(shape_id, True), normalization.invert(mesh.vertices), mesh.faces)
+        else:
+            record.update(status="failed", error=f"{shape_id}: {mesh.message}")
+            bar.write(f"error: {record['error']}", file=sys.stderr)
+        manifest["shapes"][shape_id] = record
+        write_json(layout.manifest, manifest)
+    return manifest
+
+
+def _read_manifest(layout: ReconstructionLayout) -> dict:
+    """The split's ``reconstruct.json`` (empty where there is none yet)."""
+    if not layout.manifest.is_file():
+        return {"shapes": {}}
+    try:
+        manifest = json.loads(layout.manifest.read_text())
+        if not isinstance(manifest.get("shapes"), dict):
+            raise TypeError
+    except (OSError, ValueError, TypeError, AttributeError):
+        raise ReconstructError(f"{layout.manifest}: unreadable manifest; delete {layout.root} to reconstruct the split again") from None
+    return manifest
+
+
+def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
+    """A one-shape auto-decoder holding the code (and local MLP) that training learned for ``shape_id``."""
+    from sdfrender_model.network import AutoDecoder
+
+    return AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(trained_ids.index(shape_id))).eval()
+
+
+def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:
+    from sdfrender_model.fitting import surface_point_samples
+    from sdfrender_model.samples import read_samples
+    from sdfrender.data.surface_samples import read_surface
+
+    if source == "sdf":
+        pos, neg = read_samples(dataset.samples(shape_id))
+        return torch.from_numpy(pos), torch.from_numpy(neg)
+    points, normals = read_surface(dataset.surface(shape_id), None, None)
+    return surface_point_samples(*(torch.from_numpy(array.astype(np.float32)) for array in (points, normals)))
