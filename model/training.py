@@ -212,6 +212,9 @@ def _restore(experiment, spec, samples, model, optimizer, resume) -> tuple[int, 
         raise CheckpointError(f"{spec_path(experiment)}: the training settings differ from the checkpoint's; resume with the saved spec")
     if state["shape_ids"] != samples.shape_ids:
         raise CheckpointError(f"{experiment}: the checkpoint was trained on other shapes than the given split")
+    if "optimizer" not in state:
+        raise CheckpointError(f"{checkpoint_path(experiment)}: holds no optimizer state (an imported or shipped model), "
+                              "so training cannot resume it")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     return int(state["epoch"]), float(state["loss"])
