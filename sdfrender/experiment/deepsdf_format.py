@@ -165,10 +165,10 @@ def sdfrender_state(peer_state: dict, peer: PeerNetwork, where: Path) -> dict[st
     paper = peer.spec.attention.startswith("paper_")
     renamed = {}
     for name, value in state.items():
+        if name.startswith(f"{'decoder.' if paper else ''}bn{len(peer.spec.hidden)}."):
+            continue  # the output layer's layer norm, never applied (peer_network's note)
         renamed_name = _from_peer_name(name, paper)
         if renamed_name is None:
-            if name.startswith(f"{'decoder.' if paper else ''}bn{len(peer.spec.hidden)}."):
-                continue  # the output layer's layer norm, never applied (peer_network's note)
             raise PeerFormatError(f"{where}: tensor {name!r} is not part of a {'paper' if paper else 'DeepSDF'} network of specs.json")
         renamed[renamed_name] = value
     for layer in peer.folded_layers:
