@@ -128,9 +128,9 @@ def _split_ids(source: Path, specs: dict, key: str) -> list[str]:
     name = specs.get(key)
     if not isinstance(name, str):
         raise PeerFormatError(f"{source / 'specs.json'}: no {key} names the split file")
-    path = source / name
-    if not path.is_file():
-        raise PeerFormatError(f"{source / 'specs.json'}: {key} {name!r} is not a file of {source} (paths are read beside specs.json)")
+    path = split_file(source, name)
+    if path is None:
+        raise PeerFormatError(f"{source / 'specs.json'}: {key} {name!r} is found neither beside specs.json nor in a folder above it")
     try:
         ids = split_shape_ids(read_split(path))
     except (SplitError, ShapeIdError) as error:
@@ -138,6 +138,15 @@ def _split_ids(source: Path, specs: dict, key: str) -> list[str]:
     if len(set(ids)) != len(ids):
         raise PeerFormatError(f"{path}: a <class>/<id> is listed twice (in two datasets?), so codes could not be told apart")
     return ids
+
+
+def split_file(source: Path, name: str) -> Path | None:
+    """The split file ``name`` of ``specs.json``: beside it, or in a folder above it (DeepSDF's examples name
+    theirs from the repository's root, ``examples/splits/...``)."""
+    for folder in (source.resolve(), *source.resolve().parents):
+        if (folder / name).is_file():
+            return folder / name
+    return None
 
 
 def _peer_file(folder: Path, checkpoint: str) -> Path:
@@ -156,7 +165,8 @@ def _reconstructions(source: Path, specs: dict, epoch: int, latent_size: int) ->
     if not (root / "Codes").is_dir() or not isinstance(specs.get("TestSplit"), str):
         return []
     found = []
-    document = read_split(source / specs["TestSplit"]) if (source / specs["TestSplit"]).is_file() else {}
+    test_split = split_file(source, specs["TestSplit"])
+    document = read_split(test_split) if test_split is not None else {}
     for dataset, classes in document.items():
         for shape_class, names in classes.items():
             for name in names:

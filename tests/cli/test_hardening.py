@@ -221,6 +221,9 @@ def test_bad_command_line_values_are_refused_in_one_line_before_any_output(exper
         ("render", "--mesh", mesh, "--out", str(out)): {"--frames": ["0", "-1"], "--resolution": ["2", "5000"]},
         ("render", "--out", str(out)): {"--shape": ["../x", "spot"]},
         ("slice", mesh, "--out", str(out / "slice.png")): {"--resolution": ["0", "1"], "--offset": ["nan", "2"]},
+        ("import", str(tmp_path), "--out", str(out)): {"--resolution": ["30", "0", "4096"], "--checkpoint": ["../x", "007", ""],
+                                                      "--split": ["../x"]},
+        ("query", exp, "--points", mesh, "--out", str(out / "sdf.npy")): {"--shape": ["../x", "spot"]},
     }
     assert {(command[0], option) for command, options in cases.items() for option in options} >= numeric_options()
     before = tree(experiment)

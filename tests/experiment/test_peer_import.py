@@ -154,6 +154,24 @@ def test_every_command_runs_on_imported_experiments(peer_dataset, tmp_path):
     assert main(["compare", str(deepsdf), str(attention), "--split", "test_split", "--out", str(tmp_path / "compare")]) == 0
     assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--quiet"]) == 0  # stores the references
     assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--quiet"]) == 0  # and matches them
+    # an import has no optimizer state: training refuses to resume it rather than start the optimizer afresh
+    assert main(["train", "--spec", str(deepsdf / "spec.json"), "--data", str(peer_dataset), "--split", "train_split",
+                 "--out", str(deepsdf), "--resume", "--quiet"]) == 2
+
+
+def test_split_files_named_from_a_folder_above_are_found(imported, tmp_path):
+    """DeepSDF's examples name their splits from the repository root: examples/splits/..."""
+    repository = tmp_path / "DeepSDF"
+    experiment = repository / "examples" / "mine"
+    shutil.copytree(PEERS / "deepsdf-small", experiment)
+    (repository / "examples" / "splits").mkdir()
+    specs = json.loads((experiment / "specs.json").read_text())
+    for key in ("TrainSplit", "TestSplit"):
+        (experiment / specs[key]).rename(repository / "examples" / "splits" / specs[key])
+        specs[key] = f"examples/splits/{specs[key]}"
+    (experiment / "specs.json").write_text(json.dumps(specs))
+    assert import_peer(experiment, tmp_path / "exp") == 0
+    assert (tmp_path / "exp" / "reconstructions" / "test_split" / "codes" / "cc0" / "bob.pt").is_file()
 
 
 # --- bad input: one line, exit 2, nothing written --------------------------------------------------------------
