@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sdfrender.data.exact_winding_number import exact_winding_number  # noqa: E402
-from sdfrender.data.nearest_triangle import nearest_triangle_distance  # noqa: E402
 from sdfrender.data.mesh_sources import ShapeSource  # noqa: E402
+from sdfrender.data.nearest_triangle import nearest_triangle_distance  # noqa: E402
 from sdfrender.data.prepare import load_normalized, prepare_shape  # noqa: E402
 from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points  # noqa: E402
 from sdfrender.data.signed_distance import signed_distance, unsigned_distance, winding_number  # noqa: E402

@@ -26,14 +26,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sdfrender.eval.mesh_metrics import largest_vertex_gap  # noqa: E402
+from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
 from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.field import default_precision  # noqa: E402
 from sdfrender_model.fitting import FitSpec, fit_shape  # noqa: E402
 from sdfrender_model.meshing import extract_mesh  # noqa: E402
 from sdfrender_model.samples import ShapeSamples  # noqa: E402
-from sdfrender.eval.mesh_metrics import largest_vertex_gap  # noqa: E402
-from sdfrender_model.field import default_precision  # noqa: E402
-from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 
 
 def main() -> None:

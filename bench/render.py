@@ -40,16 +40,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mitsuba as mi  # noqa: E402
 
 from bench.train import gemm_peak  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
+from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render.rigs import load_rig  # noqa: E402
+from sdfrender.render.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
+from sdfrender.render.turntable import frame_groups  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
 from sdfrender_model.field import ShapeField  # noqa: E402
-from sdfrender_model.meshing import extract_mesh  # noqa: E402
 from sdfrender_model.grouped_inference import GroupedDecoder  # noqa: E402
-from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
-from sdfrender.render.backend import use_backend  # noqa: E402
-from sdfrender.render.rigs import load_rig  # noqa: E402
-from sdfrender.render.evaluators import EVALUATORS, make_evaluator, prepare_for_tracing  # noqa: E402
-from sdfrender.render.turntable import frame_groups  # noqa: E402
-from sdfrender.render.sphere_tracer import TraceSettings, trace, trace_views  # noqa: E402
+from sdfrender_model.meshing import extract_mesh  # noqa: E402
 
 
 def plain_torch_trace(field: ShapeField, origins: torch.Tensor, directions: torch.Tensor,

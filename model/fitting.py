@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from .network import AutoDecoder, SDFNetwork
+from .random_state import private_rng
 from .samples import ShapeSamples
 from .spec import TrainingSpec
 from .training import clamped_l1
@@ -43,8 +44,14 @@ def surface_point_samples(points: torch.Tensor, normals: torch.Tensor, offset: f
 
 def fit_shape(network: SDFNetwork, training: TrainingSpec, positive: torch.Tensor, negative: torch.Tensor,
               fit: FitSpec = FitSpec()) -> tuple[AutoDecoder, list[float]]:
-    """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration."""
-    torch.manual_seed(fit.seed)
+    """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration (seeded by
+    ``fit.seed``; the caller's random state is left as it was)."""
+    with private_rng(fit.seed):
+        return _fit(network, training, positive, negative, fit)
+
+
+def _fit(network: SDFNetwork, training: TrainingSpec, positive: torch.Tensor, negative: torch.Tensor,
+         fit: FitSpec) -> tuple[AutoDecoder, list[float]]:
     network.eval().requires_grad_(False)
     model = AutoDecoder.one_shape(network, replace(training, code_init_std=fit.init_std))
     samples = ShapeSamples(["fit"], [positive], [negative])

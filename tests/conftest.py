@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from sdfrender_model.samples import ShapeSamples
 from sdfrender.cli import main
 from sdfrender.data.dataset_layout import DatasetLayout
+from sdfrender_model.samples import ShapeSamples
 from tests.paths import SHARED_DATA, SHIPPED_MESHES
 
 

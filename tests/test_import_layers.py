@@ -12,6 +12,7 @@ import ast
 from pathlib import Path
 
 from tests.paths import REPO
+
 RANK = {"utils": 0, "data": 1, "render": 2, "experiment": 2, "eval": 3, "demo": 4, "cli": 5, "__main__": 6}
 
 

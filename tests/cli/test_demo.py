@@ -8,10 +8,10 @@ import re
 import pytest
 
 from sdfrender.cli import main
-from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.eval.mesh_metrics import METRIC_NAMES
-from sdfrender.render.evaluators import resolve_evaluator
 from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+from sdfrender.render.evaluators import resolve_evaluator
+from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from tests.browser import ARTIFACTS, load_in_browser
 
 # Tolerances: renders and meshes are deterministic up to thread scheduling in float sums; a change of the

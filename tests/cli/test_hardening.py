@@ -17,20 +17,18 @@ import numpy as np
 import pytest
 import torch
 
+from sdfrender.cli import main
+from sdfrender.data.mesh_loading import MeshError, load_mesh
+from sdfrender.data.shape_ids import ShapeIdError, shape_path
+from sdfrender.experiment.layout import record_dataset
+from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+from sdfrender.utils.atomic_io import stale_temporaries
+from sdfrender.utils.folder_lock import FolderBusy, exclusive_folder
 from sdfrender_model.checkpoint import CheckpointError, checkpoint_path, load_tensors, log_path, read_training_log
 from sdfrender_model.samples import SampleError, read_samples
 from sdfrender_model.training import train
-from sdfrender.utils.atomic_io import stale_temporaries
-from sdfrender.cli import main
-from sdfrender.utils.folder_lock import FolderBusy, exclusive_folder
-from sdfrender.data.mesh_loading import MeshError, load_mesh
-from sdfrender.experiment.layout import record_dataset
-from sdfrender.data.shape_ids import ShapeIdError, shape_path
-from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
 from tests.paths import REPO
-
 from tests.tiny_models import TINY_NETWORK, TINY_TRAINING, quiet, spec
-
 
 
 class RunsCode:
@@ -256,10 +254,12 @@ INVALID_SPEC_VALUES = {
         "latent_in": [[0], [99], 2], "dropout": [-0.1, 1, float("nan")], "weight_norm": ["yes", 1],
         "positional_frequencies": [-1, 99], "attention": ["cross", 3], "attention_tokens": [0, -2],
         "attention_width": [0, -8], "attention_heads": [0, -1], "local_codes": ["no"], "local_hidden": [0, -1],
+        "layer_norm": [[4], [-1], 1], "xyz_in_all": [1, "no"], "extra_tanh": [None], "encoding_order": ["sideways", 1],
+        "attention_blocks": [0, 65],
     },
     "training": {
         "epochs": [0, -1], "scenes_per_batch": [0], "samples_per_scene": [0, 3, 1.5], "clamp_distance": [0, -1, float("nan")],
-        "code_init_std": [-1, float("inf")], "code_max_norm": [0], "code_regularization": [-1],
+        "code_init_std": [-1, float("inf")], "code_max_norm": [-1], "code_regularization": [-1],
         "code_regularization_ramp_epochs": [-1], "network_lr": [0, float("inf")], "codes_lr": [-1],
         "lr_step_epochs": [0], "lr_step_factor": [0, 1e300, -0.5], "checkpoint_every": [0], "seed": [-1, "x"],
     },

@@ -7,6 +7,7 @@ import pytest
 from sdfrender.data.mesh_loading import MeshError, load_mesh
 from tests.bad_meshes import BAD_MESHES, write_bad_meshes
 
+
 @pytest.mark.parametrize("name", sorted(BAD_MESHES))
 def test_bad_mesh_gets_a_one_line_error_naming_file_and_reason(tmp_path, name):
     write_bad_meshes(tmp_path)

@@ -16,7 +16,6 @@ from sdfrender.data.prepare import load_normalized
 from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.data.sdf_slice import colorize_sdf, slice_sdf
 from sdfrender.data.signed_distance import signed_distance
-
 from tests.paths import REPO, SHARED_DATA
 
 CLASSES = ["airplane", "chair", "lamp", "table"]

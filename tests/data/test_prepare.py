@@ -20,7 +20,6 @@ from sdfrender.data.mesh_loading import TriangleMesh
 from sdfrender.data.normalization import DEEPSDF_MARGIN
 from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.data.signed_distance import unsigned_distance
-
 from tests.bad_meshes import BAD_MESHES, write_bad_meshes
 from tests.geometry import icosphere
 

@@ -5,18 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sdfrender.data.mesh_loading import TriangleMesh, load_mesh
-from sdfrender.data.normalization import Normalization
-from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points
 from sdfrender.data.exact_winding_number import exact_winding_number, triangle_strips
-from sdfrender.data.sdf_samples import sample_surface
-from sdfrender.data.signed_distance import (
-    _cheaper_winding_number, inside_mask, orient_faces, signed_distance, unsigned_distance,
-)
-
+from sdfrender.data.mesh_loading import TriangleMesh, load_mesh
 from sdfrender.data.morton_order import MORTON_BITS, morton_code
 from sdfrender.data.nearest_triangle import nearest_triangle_distance
-
+from sdfrender.data.normalization import Normalization
+from sdfrender.data.sdf_samples import SamplingConfig, sample_sdf_points, sample_surface
+from sdfrender.data.signed_distance import _cheaper_winding_number, inside_mask, orient_faces, signed_distance, unsigned_distance
 from tests.geometry import brute_force_distance, icosphere
 
 WATERTIGHT = [

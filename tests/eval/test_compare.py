@@ -6,9 +6,9 @@ import csv
 import json
 import shutil
 
-from sdfrender_model.spec import SHIPPED_SPECS, load_spec
 from sdfrender.cli import main
 from sdfrender.eval.compare import COLUMNS, variant_name
+from sdfrender_model.spec import SHIPPED_SPECS, load_spec
 
 
 def evaluated(root, spec_name, chamfer, split="test"):

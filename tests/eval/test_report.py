@@ -8,11 +8,11 @@ import re
 import numpy as np
 import pytest
 
-from sdfrender.render.image_files import write_png
-from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.eval.mesh_metrics import METRIC_NAMES
 from sdfrender.eval.report import THUMBNAILS, write_report
 from sdfrender.eval.svg_plots import nice_ticks
+from sdfrender.render.image_files import write_png
+from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from tests.browser import ARTIFACTS, load_in_browser
 
 

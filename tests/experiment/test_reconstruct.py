@@ -11,18 +11,17 @@ import pytest
 import torch
 import trimesh
 
-import sdfrender_model.meshing
 import sdfrender.experiment.reconstruct
+import sdfrender_model.meshing
+from sdfrender.cli import main
+from sdfrender.data.normalization import Normalization
+from sdfrender.eval.mesh_metrics import METRIC_NAMES
+from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
 from sdfrender_model.checkpoint import load_trained
 from sdfrender_model.fitting import FitSpec, fit_shape, surface_point_samples
 from sdfrender_model.network import SDFNetwork
 from sdfrender_model.spec import spec_from_dict
 from sdfrender_model.training import train
-from sdfrender.cli import main
-from sdfrender.eval.mesh_metrics import METRIC_NAMES
-from sdfrender.data.normalization import Normalization
-from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
-
 from tests.tiny_models import quiet, spec
 
 FAST = ["--iterations", "40", "--resolution", "32", "--quiet", "--split", "train"]

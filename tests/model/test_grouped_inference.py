@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sdfrender_model.field import ShapeField
 from sdfrender_model import grouped_inference
+from sdfrender_model.field import ShapeField
 from sdfrender_model.grouped_inference import GroupedDecoder, morton_order
 from tests.tiny_models import VARIANTS, build
 

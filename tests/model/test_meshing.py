@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sdfrender_model.meshing import extract_mesh
 from sdfrender.eval.mesh_metrics import largest_vertex_gap, mesh_metrics
+from sdfrender_model.meshing import extract_mesh
 
 
 def sphere(radius=0.6, centre=(0.1, -0.05, 0.0)):
@@ -103,10 +103,10 @@ def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
     multiply-adds, sdfrender_model.grouped_inference); the mesh is the whole network's up to rounding."""
     import torch
 
+    from sdfrender.experiment.shipped_default import shipped_experiment
     from sdfrender_model.checkpoint import load_trained
     from sdfrender_model.field import ShapeField
     from sdfrender_model.grouped_inference import GroupedDecoder
-    from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 128
@@ -121,9 +121,9 @@ def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
 def test_bf16_meshing_gives_the_fp32_mesh_of_a_trained_model():
     """Meshing in bf16 with the values near the surface recomputed in fp32 (what reconstruct
     does) places every vertex where fp32 meshing does; bf16 alone does not."""
+    from sdfrender.experiment.shipped_default import shipped_experiment
     from sdfrender_model.checkpoint import load_trained
     from sdfrender_model.field import ShapeField
-    from sdfrender.experiment.shipped_default import shipped_experiment
 
     model, _, _ = load_trained(shipped_experiment())
     field, resolution = ShapeField(model, 0), 64

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
@@ -311,8 +310,8 @@ def test_bf16_inference_does_not_round_the_points():
     """bf16 inference multiplies the encoded point in fp32 precision (sdfrender_model.encoding.finer_point):
     near the surface of the shipped trained model its error against fp32 is well below that of the
     same bf16 field given points rounded to bf16, which move by up to 2e-3 at a coordinate of 0.5."""
-    from sdfrender_model.checkpoint import load_trained
     from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+    from sdfrender_model.checkpoint import load_trained
 
     model, _, _ = load_trained(SHIPPED_EXPERIMENT)
     fp32, bf16 = (ShapeField(model, 0).for_inference(dtype) for dtype in (torch.float32, torch.bfloat16))

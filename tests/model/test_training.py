@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 import torch
 
+from sdfrender.cli import main
 from sdfrender_model.checkpoint import CheckpointError, checkpoint_path, load_trained, log_path, read_checkpoint
 from sdfrender_model.network import SDFNetwork
 from sdfrender_model.samples import SampleError, ShapeSamples
 from sdfrender_model.spec import SpecError, load_spec, spec_from_dict
 from sdfrender_model.training import TrainingError, train
-from sdfrender.cli import main
 from tests.tiny_models import TINY_NETWORK, TINY_TRAINING, quiet, spec
+
 
 def test_short_run_lowers_the_loss_clearly(four_shapes, tmp_path):
     samples, _ = four_shapes

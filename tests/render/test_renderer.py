@@ -11,13 +11,13 @@ import torch
 
 mi = pytest.importorskip("mitsuba")
 
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.depth_normals import DepthNormals  # noqa: E402
+from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.render.rigs import Rig, RigError, load_rig  # noqa: E402
 from sdfrender_model.field import ShapeField  # noqa: E402
 from sdfrender_model.network import AutoDecoder  # noqa: E402
 from sdfrender_model.spec import NetworkSpec, resolve_spec  # noqa: E402
-from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
-from sdfrender.render.backend import use_backend  # noqa: E402
-from sdfrender.render.depth_normals import DepthNormals  # noqa: E402
-from sdfrender.render.rigs import Rig, RigError, load_rig  # noqa: E402
 from tests.geometry import ray_cosines  # noqa: E402
 
 CENTRE, RADIUS = (0.1, 0.05, -0.1), 0.5
@@ -220,9 +220,9 @@ def test_the_torch_evaluators_build_their_grids_in_bf16_only_where_the_cpu_compu
 def test_the_corner_bound_changes_nothing_but_the_cost(shape):
     """With the corner values hidden (zero: no bound) rays evaluate the SDF as soon as they reach a block
     that may hold surface; with them, the same image from fewer evaluations."""
-    from sdfrender_model.meshing import surface_blocks
     from sdfrender.render.empty_space import EmptySpaceGrid
     from sdfrender.render.evaluators import evaluate_numpy
+    from sdfrender_model.meshing import surface_blocks
 
     rig = load_rig("turntable").with_overrides(resolution=128)
     sdf = analytic(shape)
@@ -512,9 +512,9 @@ def test_the_minimum_step_is_at_most_half_a_pixel_at_the_shape(monkeypatch):
     """The shipped rigs keep the default steps up to 256^2; finer renders take finer steps, and the
     renderer traces with them."""
     import sdfrender.render.sphere_tracer
-    from sdfrender.render.turntable import ShapeRenderer
     from sdfrender.render.evaluators import AnalyticSphere
     from sdfrender.render.sphere_tracer import TraceSettings
+    from sdfrender.render.turntable import ShapeRenderer
 
     default = TraceSettings()
     for name in ("turntable", "evaluation", "regression"):
@@ -632,7 +632,6 @@ def test_the_commands_print_python_warnings_on_one_line(tmp_path, capsys, monkey
 
 def test_doctor_says_which_evaluator_auto_stands_for(monkeypatch):
     import sdfrender.render.evaluators
-
     from sdfrender.render.doctor import bf16_check
 
     for amx, evaluator in ((True, "torch-bf16"), (False, "torch")):
@@ -644,7 +643,6 @@ def test_doctor_says_which_evaluator_auto_stands_for(monkeypatch):
 @pytest.mark.parametrize(("amx", "expected"), [(True, "torch-bf16"), (False, "torch")])
 def test_auto_evaluator_marches_in_bf16_only_where_the_cpu_has_amx(monkeypatch, amx, expected):
     import sdfrender.render.evaluators
-
     from sdfrender.render.evaluators import resolve_evaluator
 
     monkeypatch.setattr(sdfrender.render.evaluators, "has_amx", lambda: amx)
@@ -725,9 +723,9 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
     import shutil
     from pathlib import Path
 
-    import sdfrender_model
     import sdfrender
     import sdfrender.render.turntable
+    import sdfrender_model
 
     packages = []
     for package in (Path(sdfrender.__file__).parent, Path(sdfrender_model.__file__).parent):
@@ -748,9 +746,9 @@ def test_a_change_to_the_rendering_code_changes_the_render_fingerprint(tmp_path,
 def test_frames_are_traced_together_only_up_to_a_wavefronts_rays(tmp_path, monkeypatch):
     import sdfrender.render.turntable
     from sdfrender.experiment.shapes import load_shape
+    from sdfrender.experiment.shipped_default import shipped_experiment
     from sdfrender.render.sphere_tracer import TraceSettings
     from sdfrender.render.turntable import frame_groups
-    from sdfrender.experiment.shipped_default import shipped_experiment
 
     assert frame_groups(list(range(6)), 1024**2) == [[0, 1, 2, 3], [4, 5]]  # the wavefront's rays run out
     assert frame_groups(list(range(30)), 32**2) == [list(range(24)), list(range(24, 30))] == frame_groups(list(range(30)), 256**2)

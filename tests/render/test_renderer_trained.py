@@ -7,16 +7,16 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
+from sdfrender.experiment.shipped_default import shipped_experiment  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender.render.evaluators import EVALUATORS  # noqa: E402
+from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
+from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
+from sdfrender.render.rigs import load_rig  # noqa: E402
+from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
 from sdfrender_model.field import ShapeField  # noqa: E402
 from sdfrender_model.meshing import extract_mesh  # noqa: E402
-from sdfrender.render.image_metrics import normal_angles_deg, view_metrics  # noqa: E402
-from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
-from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
-from sdfrender.render.backend import use_backend  # noqa: E402
-from sdfrender.render.rigs import load_rig  # noqa: E402
-from sdfrender.render.evaluators import EVALUATORS  # noqa: E402
-from sdfrender.experiment.shipped_default import shipped_experiment  # noqa: E402
 from tests.geometry import ray_cosines  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)

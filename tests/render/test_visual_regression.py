@@ -25,14 +25,12 @@ import numpy as np
 import pytest
 import torch
 
-from sdfrender.eval.image_regression import (
-    Tolerance, compare_render_sets, load_render_set, save_render_set, write_diff_page,
-)
+from sdfrender.eval.image_regression import Tolerance, compare_render_sets, load_render_set, save_render_set, write_diff_page
 from sdfrender.eval.regress import render_views
-from sdfrender.render.backend import use_backend
-from sdfrender.render.rigs import Rig, load_rig
-from sdfrender.render.evaluators import AnalyticSphere, AnalyticTorus
 from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT
+from sdfrender.render.backend import use_backend
+from sdfrender.render.evaluators import AnalyticSphere, AnalyticTorus
+from sdfrender.render.rigs import Rig, load_rig
 from tests.paths import REPO
 
 REFERENCES = REPO / "tests" / "references"
@@ -46,8 +44,8 @@ COOPVEC_RIG = dataclasses.replace(RIG, frames=2)  # the Dr.Jit-native evaluator 
 @pytest.fixture(scope="module")
 def gt_meshes(tmp_path_factory, shipped_meshes):
     """The shipped CC0 meshes normalized as prepare does, as PLY files for Mitsuba."""
-    from sdfrender.utils.atomic_io import write_ply
     from sdfrender.data.prepare import load_normalized
+    from sdfrender.utils.atomic_io import write_ply
 
     folder = tmp_path_factory.mktemp("gt")
     for name in ("spot", "bob"):
@@ -150,8 +148,8 @@ def test_one_thread_renders_what_two_threads_render(renders):
 
 
 def test_mitsuba_scalar_and_llvm_variants_agree_on_gt(renders, gt_meshes):
-    from sdfrender.render.mesh_render import render_mesh_in_variant
     from sdfrender.eval.image_regression import RenderSet
+    from sdfrender.render.mesh_render import render_mesh_in_variant
 
     scalar = RenderSet([render_mesh_in_variant(gt_meshes / "spot.ply", RIG.sensor_dict(frame), "scalar_rgb")
                         for frame in range(RIG.frames)])
@@ -197,8 +195,8 @@ def test_mutation_a_lost_positional_encoding_frequency_is_caught(renders, monkey
 
     build = PositionalEncoding.__init__
 
-    def two_frequencies(self, frequencies):
-        build(self, frequencies)
+    def two_frequencies(self, frequencies, order="by_coordinate"):
+        build(self, frequencies, order)
         if frequencies == 3:
             self.scales[-1] = 0.0  # sin(0) and cos(0): the third frequency carries nothing
 
@@ -249,8 +247,8 @@ def test_mutation_a_corrupted_reference_region_is_caught(renders, tmp_path):
 def test_sdfrender_regress_stores_compares_and_catches_perturbed_weights(tmp_path, capsys):
     import shutil
 
-    from sdfrender_model.checkpoint import checkpoint_path, load_trained
     from sdfrender.cli import main
+    from sdfrender_model.checkpoint import checkpoint_path, load_trained
 
     experiment = tmp_path / "experiment"
     for relative in ("spec.json", "checkpoints/latest.pt"):

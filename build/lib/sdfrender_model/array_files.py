@@ -43,3 +43,24 @@ def read_npz(path: Path | str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as error:
         reason = str(error).splitlines()[0] if str(error) else type(error).__name__
         raise ArrayFileError(f"{path}: corrupt or truncated .npz ({reason})") from None
+
+
+def read_points(path: Path | str) -> np.ndarray:
+    """An ``.npy`` file of (N, 3) finite points, as float32 (N may be 0)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArrayFileError(f"{path}: missing")
+    try:
+        points = np.load(path, allow_pickle=False)
+    except ValueError as error:
+        if "pickle" in str(error):
+            raise ArrayFileError(f"{path}: not an .npy of plain numbers (object data)") from None
+        raise ArrayFileError(f"{path}: not a readable .npy array ({str(error).splitlines()[0]})") from None
+    except (OSError, EOFError) as error:
+        raise ArrayFileError(f"{path}: not a readable .npy array ({str(error).splitlines()[0] or type(error).__name__})") from None
+    if not isinstance(points, np.ndarray) or points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.number):
+        shape = getattr(points, "shape", None)
+        raise ArrayFileError(f"{path}: expected an (N, 3) array of numbers, got {'an .npz archive' if shape is None else f'shape {shape}'}")
+    if not np.isfinite(points).all():
+        raise ArrayFileError(f"{path}: points hold NaN or infinite values")
+    return points.astype(np.float32)

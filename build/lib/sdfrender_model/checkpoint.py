@@ -120,7 +120,7 @@ def read_training_log(experiment: Path) -> list[dict]:
 
 def check_same_network(state: dict, spec: ExperimentSpec, where: Path) -> None:
     """Refuse a checkpoint whose network differs from ``spec``, naming the first differing key."""
-    saved = state["spec"]["network"]
+    saved = spec_from_dict(state["spec"], str(where)).to_dict()["network"]  # keys added since it was saved take their defaults
     wanted = spec.to_dict()["network"]
     for key in wanted:
         if saved.get(key) != wanted[key]:

@@ -38,30 +38,49 @@ from .encoding import finer_point
 
 
 class DeepSDFDecoder(nn.Module):
-    def __init__(self, input_size: int, hidden: tuple[int, ...], latent_in: tuple[int, ...], dropout: float, use_weight_norm: bool):
+    def __init__(self, input_size: int, hidden: tuple[int, ...], latent_in: tuple[int, ...], dropout: float, use_weight_norm: bool,
+                 layer_norm: tuple[int, ...] = (), xyz_size: int = 0, extra_tanh: bool = False):
+        """DeepSDF's options beyond the published network: ``layer_norm``, hidden layers whose output
+        is layer-normalized before the ReLU; ``xyz_size`` > 0, the last ``xyz_size`` features of the
+        input (the point) joined to every layer's input after the first but the ``latent_in`` ones
+        (which read the whole input), each hidden layer that many units narrower; ``extra_tanh``, a
+        second tanh on the output."""
         super().__init__()
         widths = [input_size, *hidden, 1]
         self.latent_in = set(latent_in)
+        self.xyz_size, self.extra_tanh = xyz_size, extra_tanh
         self.layers = nn.ModuleList()
         for index in range(len(widths) - 1):
-            out_size = widths[index + 1] - input_size if index + 1 in self.latent_in else widths[index + 1]
-            layer = nn.Linear(widths[index], out_size)
             hidden_layer = index < len(widths) - 2
+            out_size = widths[index + 1] - input_size if index + 1 in self.latent_in else widths[index + 1] - (xyz_size if hidden_layer else 0)
+            in_size = self.layers[-1].out_features + (input_size if index in self.latent_in else xyz_size) if index else input_size
+            layer = nn.Linear(in_size, out_size)
             self.layers.append(weight_norm(layer) if use_weight_norm and hidden_layer else layer)
+        self.layer_norms = nn.ModuleDict({str(index): nn.LayerNorm(self.layers[index].out_features) for index in layer_norm})
         self.relu_dropout = ReluDropout(dropout)
+
+    @property
+    def is_plain(self) -> bool:
+        """Whether the decoder is the published network: no layer norm, no point in every layer."""
+        return not self.layer_norms and not self.xyz_size
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
         """The input's parts (each (..., 1 or P, width), broadcast over the points) -> sdf (..., P)."""
         x = None
         for x in self.hidden(inputs):
             pass
-        return torch.tanh(linear(*self.joined(len(self.layers) - 1, x, inputs)))[..., 0]
+        sdf = torch.tanh(linear(*self.joined(len(self.layers) - 1, x, inputs)))
+        return (torch.tanh(sdf) if self.extra_tanh else sdf)[..., 0]
 
     def hidden(self, inputs: list[torch.Tensor]) -> Iterator[torch.Tensor]:
-        """Each hidden layer's output (ReLU and dropout applied), in turn."""
+        """Each hidden layer's output (layer norm, ReLU and dropout applied), in turn."""
         x = None
         for index in range(len(self.layers) - 1):
-            x = hidden_layer(self.joined(index, x, inputs), self.relu_dropout)
+            joined = self.joined(index, x, inputs)
+            if str(index) in self.layer_norms:
+                x = self.relu_dropout(self.layer_norms[str(index)](linear(*joined)))
+            else:
+                x = hidden_layer(joined, self.relu_dropout)
             yield x
 
     def joined(self, index: int, x: torch.Tensor | None, inputs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -78,7 +97,9 @@ class DeepSDFDecoder(nn.Module):
         ``x``, or both (the ``latent_in`` layers)."""
         if index == 0:
             return inputs
-        return [x, *inputs] if index in self.latent_in else [x]
+        if index in self.latent_in:
+            return [x, *inputs]
+        return [x, inputs[-1][..., -self.xyz_size:]] if self.xyz_size else [x]
 
 
 def hidden_layer(joined: tuple[torch.Tensor, torch.Tensor, torch.Tensor], relu_dropout: ReluDropout) -> torch.Tensor:

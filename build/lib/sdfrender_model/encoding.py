@@ -3,7 +3,8 @@
 gamma(p) = (p, sin(2^0 pi p), cos(2^0 pi p), ..., sin(2^(L-1) pi p), cos(2^(L-1) pi p)),
 applied to each coordinate of points in the unit-sphere frame as they are.
 Unlike the AttentionSDF paper's code, coordinates are never min/max-normalized
-per batch, so a point's features never depend on the other points in its batch.
+per batch, so a point's features never depend on the other points in its batch
+(an imported paper network reads them as if every batch spanned [-1, 1]^3).
 
 The encoding runs in the points' precision, and the layers that read it
 (:func:`point_linear`) multiply it in that precision: bf16 inference keeps
@@ -24,9 +25,12 @@ from torch.nn import functional as F
 
 
 class PositionalEncoding(nn.Module):
-    def __init__(self, frequencies: int):
+    def __init__(self, frequencies: int, order: str = "by_coordinate"):
+        """``order``: the sines (then the cosines) ``by_coordinate`` (x at every frequency, then y, z) or
+        ``by_frequency`` (x, y, z at the lowest frequency, then the next; the AttentionSDF paper code's)."""
         super().__init__()
         self.frequencies = frequencies
+        self.by_frequency = order == "by_frequency"
         # not a buffer: module.to(torch.bfloat16) would round pi to 3.140625; cast to the points' dtype per call
         self.scales = (2.0 ** torch.arange(frequencies, dtype=torch.float64)) * math.pi
 
@@ -37,7 +41,8 @@ class PositionalEncoding(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.frequencies == 0:
             return points
-        angles = (points[..., :, None] * self.scales.to(points.device, points.dtype)).flatten(-2)
+        scales = self.scales.to(points.device, points.dtype)
+        angles = (points[..., None, :] * scales[:, None] if self.by_frequency else points[..., :, None] * scales).flatten(-2)
         return torch.cat([points, torch.sin(angles), torch.cos(angles)], dim=-1)
 
 

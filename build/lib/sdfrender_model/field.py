@@ -53,7 +53,7 @@ class ShapeField:
         network = SDFNetwork(dataclasses.replace(self.spec, weight_norm=False, dropout=0.0))
         network.load_state_dict(_folded_state(self.model.network))
         model = AutoDecoder(network, copy.deepcopy(self.model.codes)).eval().requires_grad_(False).to(dtype)
-        if grouped and dtype == torch.float32 and self.device.type == "cpu":  # a GPU gains nothing from it
+        if grouped and dtype == torch.float32 and self.device.type == "cpu" and network.decoder.is_plain:  # a GPU gains nothing
             network.decoder = GroupedDecoder(network.decoder)
         return ShapeField(model, self.shape_index)
 

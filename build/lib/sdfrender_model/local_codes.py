@@ -23,7 +23,7 @@ class ShapeCodes(nn.Module):
                  local_features: int = 0, local_hidden: int = 0):
         super().__init__()
         self.count = count
-        self.latent = nn.Embedding(count, latent_size, max_norm=max_norm)
+        self.latent = nn.Embedding(count, latent_size, max_norm=max_norm or None)  # 0: codes without a bound
         nn.init.normal_(self.latent.weight, 0.0, init_std or 1.0 / math.sqrt(latent_size))
         self.local = local_features > 0
         if self.local:
@@ -39,6 +39,8 @@ class ShapeCodes(nn.Module):
 
         Training calls this before each batch so that every process of a
         distributed run (each looking up other rows) holds the same codes."""
+        if self.latent.max_norm is None:
+            return
         norms = self.latent.weight.norm(dim=1, keepdim=True)
         self.latent.weight.mul_((self.latent.max_norm / (norms + 1e-7)).clamp(max=1.0))
 

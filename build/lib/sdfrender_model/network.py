@@ -14,18 +14,23 @@ from .attention import AttentionConditioner
 from .decoder import DeepSDFDecoder
 from .encoding import PositionalEncoding
 from .local_codes import ShapeCodes
-from .spec import NetworkSpec, SpecError, TrainingSpec
+from .paper_attention import PaperTransformer
+from .spec import PAPER_ATTENTION_FORMS, NetworkSpec, SpecError, TrainingSpec
 
 
 class SDFNetwork(nn.Module):
     def __init__(self, spec: NetworkSpec):
         super().__init__()
         self.spec = spec
-        self.encoding = PositionalEncoding(spec.positional_frequencies)
+        self.encoding = PositionalEncoding(spec.positional_frequencies, spec.encoding_order)
         features = self.encoding.output_size
         if spec.attention == "none":
             self.conditioner = None
             decoder_input = spec.latent_size + features
+        elif spec.attention in PAPER_ATTENTION_FORMS:  # the decoder reads the transformer's output alone
+            self.conditioner = PaperTransformer(spec.attention, spec.latent_size, features, spec.attention_blocks,
+                                                spec.attention_heads, spec.attention_width)
+            decoder_input = self.conditioner.output_size
         else:
             self.conditioner = AttentionConditioner(
                 spec.attention, spec.latent_size, features, spec.attention_tokens, spec.attention_width, spec.attention_heads
@@ -37,14 +42,18 @@ class SDFNetwork(nn.Module):
                     f"invalid network.hidden: layer {layer - 1} ({spec.hidden[layer - 1]} wide) must be wider than the "
                     f"decoder input ({decoder_input}) re-joined before layer {layer} (network.latent_in)"
                 )
-        self.decoder = DeepSDFDecoder(decoder_input, spec.hidden, spec.latent_in, spec.dropout, spec.weight_norm)
+        self.decoder = DeepSDFDecoder(decoder_input, spec.hidden, spec.latent_in, spec.dropout, spec.weight_norm,
+                                      spec.layer_norm, features if spec.xyz_in_all else 0, spec.extra_tanh)
 
     def forward(self, codes: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """codes (B, P or 1, L) and encoded points (B, P, F) -> sdf (B, P); a code of shape (B, 1, L) holds for all P points."""
         return self.decoder(self.decoder_inputs(codes, features))
 
     def decoder_inputs(self, codes: torch.Tensor, features: torch.Tensor) -> list[torch.Tensor]:
-        """The parts of the decoder's input: the (attention-conditioned) codes and the encoded points."""
+        """The parts of the decoder's input: the (attention-conditioned) codes and the encoded points, or
+        the paper code's transformer output alone."""
+        if isinstance(self.conditioner, PaperTransformer):
+            return [self.conditioner(codes, features)]
         return [codes if self.conditioner is None else self.conditioner(codes, features), features]
 
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ATTENTION_FORMS = ("none", "self", "cross_coords", "cross_latent", "single_token")
+PAPER_ATTENTION_FORMS = ("paper_self", "paper_cross_coords", "paper_cross_latent")  # model.paper_attention
+ENCODING_ORDERS = ("by_coordinate", "by_frequency")
 MAX_WIDTH, MAX_LAYERS = 8192, 64  # far beyond the paper's networks; guards against a typo's out-of-memory crash
 MAX_FREQUENCIES = 30  # 2^30 pi: beyond, float32 coordinates carry no phase at all
 
@@ -25,18 +27,28 @@ class SpecError(ValueError):
 
 @dataclass(frozen=True)
 class NetworkSpec:
-    """The AttentionSDF family: DeepSDF plus three switchable changes."""
+    """The AttentionSDF family: DeepSDF plus three switchable changes.
+
+    ``layer_norm``, ``xyz_in_all`` and ``extra_tanh`` are DeepSDF decoder options that sdfrender's own
+    specs leave off and imported experiments may use (``norm_layers`` without weight norm,
+    ``xyz_in_all``, ``use_tanh``); ``encoding_order`` and the ``paper_*`` attention forms (with
+    ``attention_blocks``) describe networks of the AttentionSDF paper's code."""
 
     latent_size: int = 256
     hidden: tuple[int, ...] = (512,) * 8
     latent_in: tuple[int, ...] = (4,)
     dropout: float = 0.2
     weight_norm: bool = True
+    layer_norm: tuple[int, ...] = ()  # hidden layers whose output is layer-normalized before the ReLU
+    xyz_in_all: bool = False  # the point (the decoder input's last features) joins every layer's input after the first
+    extra_tanh: bool = False  # a second tanh on the output (DeepSDF's use_tanh; its output always has one)
     positional_frequencies: int = 0
+    encoding_order: str = "by_coordinate"  # the encoded features' order: each coordinate's frequencies, or each frequency's coordinates
     attention: str = "none"
     attention_tokens: int = 8
     attention_width: int = 128
     attention_heads: int = 4
+    attention_blocks: int = 1  # transformer blocks of the paper_* forms
     local_codes: bool = False
     local_hidden: int = 64
 
@@ -48,14 +60,20 @@ class NetworkSpec:
         _require(0 <= self.dropout < 1, "network.dropout", "a probability in [0, 1)")
         _require(0 <= self.positional_frequencies <= MAX_FREQUENCIES, "network.positional_frequencies",
                  f"0 (off) or a count up to {MAX_FREQUENCIES}")
-        _require(self.attention in ATTENTION_FORMS, "network.attention", "one of " + ", ".join(ATTENTION_FORMS))
+        _require(all(0 <= i < len(self.hidden) for i in self.layer_norm), "network.layer_norm",
+                 f"hidden layer indices in 0..{len(self.hidden) - 1}")
+        _require(self.encoding_order in ENCODING_ORDERS, "network.encoding_order", "one of " + ", ".join(ENCODING_ORDERS))
+        forms = ATTENTION_FORMS + PAPER_ATTENTION_FORMS
+        _require(self.attention in forms, "network.attention", "one of " + ", ".join(forms))
+        _require(0 < self.attention_blocks <= MAX_LAYERS, "network.attention_blocks", f"a positive integer up to {MAX_LAYERS}")
         _require(self.attention_tokens > 0, "network.attention_tokens", "a positive integer")
         _require(0 < self.attention_width <= MAX_WIDTH, "network.attention_width", f"a positive integer up to {MAX_WIDTH}")
         _require(self.attention_heads > 0, "network.attention_heads", "a positive integer")
         _require(0 < self.local_hidden <= MAX_WIDTH, "network.local_hidden", f"a positive integer up to {MAX_WIDTH}")
-        if self.attention != "none":
+        if self.attention in ATTENTION_FORMS[1:]:
             _require(self.latent_size % self.attention_tokens == 0,
                      "network.attention_tokens", f"a divisor of latent_size ({self.latent_size})")
+        if self.attention != "none":
             _require(self.attention_width % self.attention_heads == 0, "network.attention_heads", "a divisor of attention_width")
 
 
@@ -68,7 +86,7 @@ class TrainingSpec:
     samples_per_scene: int = 16384
     clamp_distance: float = 0.1
     code_init_std: float = 0.0  # 0 means 1 / sqrt(latent_size), DeepSDF's choice
-    code_max_norm: float = 1.0
+    code_max_norm: float = 1.0  # codes are scaled back to this length at each lookup; 0: no bound
     code_regularization: float = 1e-4
     code_regularization_ramp_epochs: int = 100
     network_lr: float = 5e-4
@@ -82,8 +100,9 @@ class TrainingSpec:
         for name in ("epochs", "scenes_per_batch", "samples_per_scene", "lr_step_epochs", "checkpoint_every"):
             _require(getattr(self, name) > 0, f"training.{name}", "a positive integer")
         _require(self.samples_per_scene % 2 == 0, "training.samples_per_scene", "an even number (half positive, half negative)")
-        for name in ("clamp_distance", "network_lr", "codes_lr", "code_max_norm"):
+        for name in ("clamp_distance", "network_lr", "codes_lr"):
             _require(getattr(self, name) > 0, f"training.{name}", "a positive number")
+        _require(self.code_max_norm >= 0, "training.code_max_norm", "a positive number, or 0 for codes without a bound")
         _require(0 < self.lr_step_factor <= 1, "training.lr_step_factor", "a number in (0, 1] (each step multiplies the rates by it)")
         _require(self.code_regularization >= 0, "training.code_regularization", "a non-negative number")
         _require(self.code_init_std >= 0, "training.code_init_std", "0 (DeepSDF's 1 / sqrt(latent_size)) or a positive number")

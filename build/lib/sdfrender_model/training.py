@@ -28,6 +28,7 @@ from .checkpoint import (
 )
 from .field import bf16_units
 from .network import AutoDecoder
+from .random_state import private_rng
 from .samples import ShapeSamples, epoch_order, seed_for
 from .spec import ExperimentSpec
 
@@ -102,7 +103,12 @@ def _train(spec, samples, experiment, options, process) -> dict:
     if options.precision == "bf16" and device.type == "cpu" and not bf16_units() and process.writes:
         warnings.warn("this CPU computes no bf16 natively (no AVX-512 BF16 or AMX): bf16 autocast is emulated here "
                       "and far slower than fp32; train with --precision fp32", stacklevel=2)
-    torch.manual_seed(training.seed)
+    with private_rng(training.seed, device):  # the codes' and network's initial values; the caller's state is kept
+        return _train_on(spec, samples, experiment, options, process, device)
+
+
+def _train_on(spec, samples, experiment, options, process, device) -> dict:
+    training = spec.training
     model = AutoDecoder.build(spec.network, training, len(samples)).to(device)
     optimizer = torch.optim.Adam([
         {"params": model.network.parameters(), "lr": training.network_lr},
@@ -137,7 +143,7 @@ def _train_epoch(wrapped, model, optimizer, samples, spec, epoch, device, option
     for group, base in zip(optimizer.param_groups, (training.network_lr, training.codes_lr)):
         group["lr"] = base * training.lr_step_factor ** (epoch // training.lr_step_epochs)
     ramp = min(1.0, epoch / training.code_regularization_ramp_epochs) if training.code_regularization_ramp_epochs else 1.0
-    torch.manual_seed(seed_for(training.seed, epoch, process.rank))  # dropout masks
+    torch.manual_seed(seed_for(training.seed, epoch, process.rank))  # dropout masks (inside _train's private_rng)
     order = epoch_order(len(samples), epoch, training.seed)
     wrapped.train()
     start = time.perf_counter()
@@ -212,6 +218,9 @@ def _restore(experiment, spec, samples, model, optimizer, resume) -> tuple[int, 
         raise CheckpointError(f"{spec_path(experiment)}: the training settings differ from the checkpoint's; resume with the saved spec")
     if state["shape_ids"] != samples.shape_ids:
         raise CheckpointError(f"{experiment}: the checkpoint was trained on other shapes than the given split")
+    if "optimizer" not in state:
+        raise CheckpointError(f"{checkpoint_path(experiment)}: holds no optimizer state (an imported or shipped model), "
+                              "so training cannot resume it")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     return int(state["epoch"]), float(state["loss"])

@@ -13,10 +13,14 @@ import sys
 import warnings
 
 from sdfrender import __version__
-from sdfrender.cli import compare, demo, doctor, evaluate, metrics, prepare, reconstruct, regress, render, slice, train
+from sdfrender.cli import (
+    compare, demo, doctor, evaluate, export, import_experiment, metrics, prepare, query, reconstruct, regress, render, slice,
+    train,
+)
 from sdfrender.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
 
-COMMANDS = (doctor, prepare, train, reconstruct, evaluate, compare, regress, metrics, render, demo, slice)
+COMMANDS = (doctor, prepare, train, import_experiment, reconstruct, evaluate, compare, regress, metrics, render, query, export, demo,
+            slice)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     from sdfrender.eval.compare import CompareError
     from sdfrender.eval.image_regression import RenderSetError
     from sdfrender.eval.regress import RegressError
+    from sdfrender.experiment.deepsdf_format import PeerFormatError
     from sdfrender.experiment.layout import ReconstructError
     from sdfrender.experiment.shapes import ShapeNotFound
     from sdfrender.experiment.shipped_default import ShippedModelMissing
@@ -69,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             return args.run(args)
     except (
         ArrayFileError, CheckpointError, CompareError, EnvironmentProblem, FolderBusy, FolderNotWritable, MeshError,
-        PrepareError, ReconstructError, RegressError, RenderError, RenderSetError, RigError, SampleError, ShapeIdError,
+        PeerFormatError, PrepareError, ReconstructError, RegressError, RenderError, RenderSetError, RigError, SampleError, ShapeIdError,
         ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,
     ) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)

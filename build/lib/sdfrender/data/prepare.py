@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from sdfrender.data.dataset_layout import DatasetLayout
+from sdfrender.data.deepsdf_data import DeepSDFShape, dataset_keys
 from sdfrender.data.mesh_loading import MeshError, TriangleMesh, load_mesh
 from sdfrender.data.mesh_sources import ShapeSource, find_shapes
 from sdfrender.data.normalization import Normalization
@@ -55,6 +56,9 @@ class PrepareConfig:
     seed: int = option(0, "seed of the samples and of the train/test split", type=integer(minimum=0))
     split_file: list[Path] = option([], "DeepSDF split file(s) to use instead of a random split; only listed shapes are prepared")
     dataset_name: str = option("", "dataset key inside the split files (default: the --out folder's name)")
+    deepsdf_data: Path | None = option(None, "a DeepSDF data folder (SdfSamples/, SurfaceSamples/, NormalizationParameters/) "
+                                       "whose normalization, SDF samples and surface points each shape keeps instead of "
+                                       "computing them; needs --split-file (docs/commands.md)", type=Path)
     overwrite: bool = option(False, "redo every shape, even finished ones, and accept changed sampling settings")
 
 
@@ -77,6 +81,9 @@ def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSumm
         raise PrepareError(f"{layout.root}: --out must be a folder, and this is a file")
     shapes, source_errors = find_shapes(config.sources)
     listed = _listed_shapes(config.split_file)
+    if config.deepsdf_data is not None and (listed is None or not Path(config.deepsdf_data).is_dir()):
+        raise PrepareError(f"--deepsdf-data {config.deepsdf_data}: " + ("needs --split-file (DeepSDF's folders are named by "
+                           "the split files' dataset key)" if listed is None else "no such folder"))
     if listed is not None:
         missing = sorted(set(listed) - {shape.shape_id for shape in shapes})
         if missing:
@@ -119,19 +126,31 @@ def load_normalized(path: Path | str) -> tuple[TriangleMesh, Normalization]:
     return orient_faces(TriangleMesh(normalization.apply(mesh.vertices), mesh.faces)), normalization
 
 
-def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed: int) -> dict:
+def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed: int, deepsdf: DeepSDFShape | None = None) -> dict:
     """Prepare one shape; return its manifest record (never raises for bad meshes). A shape that fails
-    leaves none of its files."""
+    leaves none of its files. With ``deepsdf``, its normalization, SDF samples and surface points are
+    the DeepSDF data folder's (:mod:`sdfrender.data.deepsdf_data`)."""
     layout = DatasetLayout(root)
     record = {"shape_id": shape.shape_id, "source": str(shape.path)}
     start = time.perf_counter()
     normalization_file, surface_file, mesh_file, samples_file = layout.shape_files(shape.shape_id)
     try:
-        mesh, normalization = load_normalized(shape.path)
+        if deepsdf is None:
+            mesh, normalization = load_normalized(shape.path)
+        else:
+            normalization = deepsdf.read_normalization()
+            raw = load_mesh(shape.path)
+            mesh = orient_faces(TriangleMesh(normalization.apply(raw.vertices), raw.faces))
+            record["deepsdf_data"] = {"samples": str(deepsdf.samples), "surface": str(deepsdf.surface),
+                                      "normalization": str(deepsdf.normalization)}
         loaded = time.perf_counter()
         rng = np.random.default_rng([seed, zlib.crc32(shape.shape_id.encode())])
-        surface_points, surface_normals = sample_surface(mesh, sampling.surface_samples, rng)
-        pos, neg = sample_sdf(mesh, sampling, rng)
+        if deepsdf is None:
+            surface_points, surface_normals = sample_surface(mesh, sampling.surface_samples, rng)
+            pos, neg = sample_sdf(mesh, sampling, rng)
+        else:
+            surface_points, surface_normals = deepsdf.read_surface(normalization, mesh)
+            pos, neg = deepsdf.read_samples()
         if len(pos) == 0 or len(neg) == 0:
             raise MeshError(shape.path, f"no {'outside' if len(pos) == 0 else 'inside'} samples among {sampling.samples}; "
                             "raise --samples")
@@ -176,7 +195,10 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
         initializer=_init_worker,
         initargs=(os.getpid(), max(1, (os.cpu_count() or 1) // workers)),
     ) as pool:
-        futures = {pool.submit(prepare_shape, shape, layout.root, config.sampling, config.seed): shape for shape in todo}
+        keys = dataset_keys([read_split(path) for path in config.split_file]) if config.deepsdf_data else {}
+        futures = {pool.submit(prepare_shape, shape, layout.root, config.sampling, config.seed,
+                               DeepSDFShape.of(config.deepsdf_data, keys[shape.shape_id], shape.shape_id) if keys else None): shape
+                   for shape in todo}
         try:
             for future in as_completed(futures):
                 record = future.result()
@@ -231,7 +253,8 @@ def _is_finished(layout: DatasetLayout, manifest: dict, shape: ShapeSource) -> b
 
 
 def _settings(config: PrepareConfig) -> dict:
-    return {"sampling": config.sampling.to_dict(), "seed": config.seed}
+    deepsdf = {"deepsdf_data": str(Path(config.deepsdf_data).resolve())} if config.deepsdf_data else {}
+    return {"sampling": config.sampling.to_dict(), "seed": config.seed, **deepsdf}
 
 
 def _open_manifest(layout: DatasetLayout, config: PrepareConfig) -> dict:

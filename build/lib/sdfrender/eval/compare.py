@@ -28,7 +28,11 @@ from sdfrender.utils.atomic_io import atomic_open
 
 ATTENTION_NAMES = {"self": "self-attention", "cross_coords": "cross-attention, coordinates as query",
                    "cross_latent": "cross-attention, latent tokens as query",
-                   "single_token": "one-token attention (degenerate baseline)"}
+                   "single_token": "one-token attention (degenerate baseline)",
+                   # networks of the AttentionSDF paper's code (sdfrender import)
+                   "paper_self": "paper code's transformer, self-attention",
+                   "paper_cross_coords": "paper code's transformer, coordinates as query",
+                   "paper_cross_latent": "paper code's transformer, latent as query"}
 ROW_ORDER = ("DeepSDF", *(f"attention: {name}" for name in ATTENTION_NAMES.values()))
 COLUMNS = (("chamfer_deepsdf", "mean"), ("chamfer_deepsdf", "median"), ("chamfer_l1", "mean"),
            ("normal_consistency", "mean"), ("fscore@0.01", "mean"), ("fscore@0.02", "mean"),

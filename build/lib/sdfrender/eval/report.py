@@ -14,6 +14,7 @@ and sets ``data-broken-images`` on ``<body>`` (the browser test reads it).
 
 from __future__ import annotations
 
+import json
 import platform
 from datetime import datetime, timezone
 from html import escape
@@ -102,7 +103,22 @@ def _header(experiment: Path, metrics: dict) -> str:
             f"<p class=\"note\">split <b>{escape(metrics['split'])}</b>: {metrics['shapes_ok']} shapes evaluated, "
             f"{metrics['shapes_failed']} failed. Experiment folder <code>{escape(str(experiment))}</code>; written {stamp}. "
             "Numbers are in <code>metrics.json</code> and <code>metrics.csv</code> beside this page."
-            + _image_provenance(metrics) + "</p>")
+            + _image_provenance(metrics) + "</p>" + _import_notes(experiment))
+
+
+def _import_notes(experiment: Path) -> str:
+    """Where an imported experiment came from and what its import changed (``import.json``), as a paragraph."""
+    record = experiment / "import.json"
+    try:
+        imported = json.loads(record.read_text()) if record.is_file() else None
+    except (OSError, ValueError):
+        imported = None
+    if not isinstance(imported, dict):
+        return ""
+    notes = "".join(f"<li>{escape(str(note))}</li>" for note in imported.get("notes", []))
+    return (f"<p class=\"note\">Imported from a <b>{escape(str(imported.get('architecture')))}</b> experiment "
+            f"(<code>{escape(str(imported.get('source')))}</code>, epoch {escape(str(imported.get('epoch')))}) by "
+            f"<code>sdfrender import</code>.</p>" + (f"<ul class=\"note\">{notes}</ul>" if notes else ""))
 
 
 def _image_provenance(metrics: dict) -> str:

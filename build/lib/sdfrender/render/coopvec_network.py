@@ -19,11 +19,25 @@ import math
 import drjit as dr
 import drjit.nn as nn
 import numpy as np
+from sdfrender_model.spec import SpecError
+
+
+def unported_options(spec) -> list[str]:
+    """The spec's options this port does not compute (imported networks may use them); none for
+    sdfrender's own specs."""
+    unported = {"layer_norm": bool(spec.layer_norm), "xyz_in_all": spec.xyz_in_all, "extra_tanh": spec.extra_tanh,
+                "encoding_order by_frequency": spec.encoding_order != "by_coordinate",
+                f"attention {spec.attention}": spec.attention.startswith("paper_")}
+    return [name for name, used in unported.items() if used]
 
 
 class CoopVecNetwork:
     def __init__(self, tensors: dict[str, np.ndarray], spec, layout: str = "inference"):
         import mitsuba as mi
+
+        if unported_options(spec):
+            raise SpecError(f"the coopvec evaluator does not compute this network's {', '.join(unported_options(spec))}; "
+                            "use --evaluator torch")
 
         self.spec, self.layout = spec, layout
         self.Float, self.TensorXf = mi.Float, mi.TensorXf

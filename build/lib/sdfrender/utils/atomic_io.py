@@ -54,6 +54,11 @@ def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
         np.savez(handle, **arrays)
 
 
+def write_npy(path: Path | str, array: np.ndarray) -> None:
+    with atomic_open(path, "wb") as handle:
+        np.save(handle, array)
+
+
 def write_ply(path: Path | str, vertices: np.ndarray, faces: np.ndarray) -> None:
     """A triangle mesh as binary PLY, vertices and faces exactly as given."""
     import trimesh
