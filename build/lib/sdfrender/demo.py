@@ -84,9 +84,9 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
 
 def _retrain(experiment: Path, data: Path, progress: bool) -> None:
     """Train the default spec from scratch as the shipped model was made (resuming a run cut short)."""
+    from sdfrender.experiment.training import train_on_dataset
     from sdfrender_model.spec import load_spec
     from sdfrender_model.training import TrainOptions
-    from sdfrender.experiment.training import train_on_dataset
 
     options = TrainOptions(precision=train_precision(), progress=progress,
                            resume=(experiment / "checkpoints" / "latest.pt").is_file())

@@ -44,11 +44,6 @@ def _one_line_warnings():
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sdfrender_model.array_files import ArrayFileError
-    from sdfrender_model.checkpoint import CheckpointError
-    from sdfrender_model.samples import SampleError
-    from sdfrender_model.spec import SpecError
-    from sdfrender_model.training import TrainingError
     from sdfrender.data.mesh_loading import MeshError
     from sdfrender.data.prepare import PrepareError
     from sdfrender.data.shape_ids import ShapeIdError
@@ -64,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     from sdfrender.render.turntable import RenderError
     from sdfrender.utils.folder_lock import FolderBusy, FolderNotWritable
     from sdfrender.utils.llvm_backend import EnvironmentProblem
+    from sdfrender_model.array_files import ArrayFileError
+    from sdfrender_model.checkpoint import CheckpointError
+    from sdfrender_model.samples import SampleError
+    from sdfrender_model.spec import SpecError
+    from sdfrender_model.training import TrainingError
 
     try:
         args = build_parser().parse_args(argv)

@@ -33,14 +33,14 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender_model.checkpoint import require_checkpoint
-    from sdfrender_model.field import default_precision
-    from sdfrender_model.fitting import FitSpec
     from sdfrender.eval.evaluate import evaluate
     from sdfrender.experiment.layout import ReconstructionLayout
     from sdfrender.experiment.reconstruct import reconstruct
     from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
+    from sdfrender_model.checkpoint import require_checkpoint
+    from sdfrender_model.field import default_precision
+    from sdfrender_model.fitting import FitSpec
 
     require_checkpoint(args.experiment)  # before offering to reconstruct
     load_rig(args.rig)  # a bad rig is refused before any work

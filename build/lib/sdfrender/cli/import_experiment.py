@@ -45,8 +45,8 @@ def add_parser(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from sdfrender.experiment.peer_experiments import import_experiment
     from sdfrender.experiment.layout import ReconstructionLayout
+    from sdfrender.experiment.peer_experiments import import_experiment
 
     record = import_experiment(args.source, args.out, args.data, args.checkpoint, args.split, args.resolution, not args.quiet)
     print(f"imported {record['architecture']} experiment {args.source} (epoch {record['epoch']}) into {args.out}")

@@ -24,9 +24,9 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender_model.array_files import read_points
     from sdfrender.experiment.shapes import load_shape
     from sdfrender.utils.atomic_io import write_npy
+    from sdfrender_model.array_files import read_points
 
     points = read_points(args.points)
     field = load_shape(args.experiment, args.shape).field

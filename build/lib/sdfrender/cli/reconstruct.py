@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sdfrender_model.fitting import FitSpec
 from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
 from sdfrender.data.splits import split_name_argument
 from sdfrender.utils.option_types import integer, number
+from sdfrender_model.fitting import FitSpec
 
 
 def add_parser(commands) -> None:
@@ -45,8 +45,8 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender_model.field import default_precision
     from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender_model.field import default_precision
 
     precision = default_precision() if args.precision == "auto" else args.precision
     fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2, precision=precision)

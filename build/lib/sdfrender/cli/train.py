@@ -34,9 +34,9 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sdfrender.experiment.training import train_on_dataset
     from sdfrender_model.spec import resolve_spec
     from sdfrender_model.training import TrainOptions
-    from sdfrender.experiment.training import train_on_dataset
 
     options = TrainOptions(device=args.device, precision=args.precision, resume=args.resume, progress=not args.quiet,
                            chunk_samples=args.chunk_samples)

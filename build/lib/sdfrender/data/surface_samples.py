@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sdfrender_model.array_files import ArrayFileError, read_npz
 from sdfrender.data.mesh_loading import MeshError, load_mesh
 from sdfrender.data.normalization import Normalization
 from sdfrender.data.sdf_samples import sample_surface
+from sdfrender_model.array_files import ArrayFileError, read_npz
 
 
 def read_surface(path: Path | str, count: int | None, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:

@@ -104,9 +104,9 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
     metrics, or fail the shape whose code or GT mesh is missing or unreadable. A shape's render is kept
     while its code, the network, the GT, rig and evaluator are the same
     (:func:`~sdfrender.render.turntable.render_turntable` resumes)."""
-    from sdfrender_model.checkpoint import load_trained
     from sdfrender.experiment.shapes import reconstructed_field
     from sdfrender.render.turntable import render_turntable
+    from sdfrender_model.checkpoint import load_trained
 
     trained = load_trained(layout.experiment)
     for shape_id, entry in shapes.items():

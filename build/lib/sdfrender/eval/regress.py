@@ -20,14 +20,7 @@ from pathlib import Path
 
 from sdfrender.data.shape_ids import check_shape_id
 from sdfrender.eval.image_regression import (
-    SET_FILE,
-    Comparison,
-    RenderSet,
-    RenderSetError,
-    Tolerance,
-    compare_render_sets,
-    load_render_set,
-    save_render_set,
+    SET_FILE, Comparison, RenderSet, RenderSetError, Tolerance, compare_render_sets, load_render_set, save_render_set,
     write_diff_page,
 )
 from sdfrender.experiment.layout import ExperimentLayout
@@ -79,10 +72,10 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
             rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
     from tqdm import tqdm
 
-    from sdfrender_model.checkpoint import checkpoint_path, load_trained
-    from sdfrender_model.field import ShapeField
     from sdfrender.experiment.shapes import ShapeNotFound
     from sdfrender.render.rigs import load_rig
+    from sdfrender_model.checkpoint import checkpoint_path, load_trained
+    from sdfrender_model.field import ShapeField
 
     experiment = Path(experiment)
     rig = load_rig(rig_name)

@@ -91,8 +91,8 @@ def import_experiment(source: Path, out: Path, data: Path | None = None, checkpo
 
 def export_experiment(experiment: Path, out: Path) -> dict:
     """Write the DeepSDF-format experiment of ``experiment`` (a DeepSDF-architecture network) into ``out``."""
-    from sdfrender_model.checkpoint import load_trained, read_checkpoint
     from sdfrender.experiment.shapes import reconstructed_field, reconstructed_ids
+    from sdfrender_model.checkpoint import load_trained, read_checkpoint
 
     experiment, out = Path(experiment), Path(out)
     model, shape_ids, spec = load_trained(experiment)

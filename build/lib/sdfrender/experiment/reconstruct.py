@@ -120,9 +120,9 @@ def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):
 
 
 def _fit_samples(dataset: DatasetLayout, shape_id: str, source: str) -> tuple[torch.Tensor, torch.Tensor]:
+    from sdfrender.data.surface_samples import read_surface
     from sdfrender_model.fitting import surface_point_samples
     from sdfrender_model.samples import read_samples
-    from sdfrender.data.surface_samples import read_surface
 
     if source == "sdf":
         pos, neg = read_samples(dataset.samples(shape_id))

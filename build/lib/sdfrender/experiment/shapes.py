@@ -48,10 +48,10 @@ def reconstructed_field(trained, code: Path):
 
 def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape:
     """The field of ``shape_id`` (``<class>/<id>``); ``trained`` = load_trained(experiment) if already loaded."""
-    from sdfrender_model.checkpoint import load_trained
-    from sdfrender_model.field import ShapeField
     from sdfrender.experiment.layout import ReconstructError, experiment_dataset
     from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT, shipped_gt_mesh
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
 
     trained = trained or load_trained(Path(experiment))
     model, shape_ids, _ = trained

@@ -52,8 +52,8 @@ def copy_slim_experiment(experiment: Path, target: Path) -> None:
 
     import torch
 
-    from sdfrender_model.checkpoint import checkpoint_path, load_tensors, log_path, read_training_log, spec_path
     from sdfrender.utils.atomic_io import atomic_open
+    from sdfrender_model.checkpoint import checkpoint_path, load_tensors, log_path, read_training_log, spec_path
 
     experiment, target = Path(experiment), Path(target)
     state = load_tensors(checkpoint_path(experiment))

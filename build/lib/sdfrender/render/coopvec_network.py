@@ -19,6 +19,7 @@ import math
 import drjit as dr
 import drjit.nn as nn
 import numpy as np
+
 from sdfrender_model.spec import SpecError
 
 

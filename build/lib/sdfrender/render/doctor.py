@@ -43,8 +43,8 @@ def smoke_render(resolution: int = 32) -> tuple[float, float]:
 
 def bf16_check() -> Check:
     """The CPU's bf16 units as torch sees them, and the defaults they set (informational)."""
-    from sdfrender_model.field import bf16_units, default_precision
     from sdfrender.render.evaluators import resolve_evaluator
+    from sdfrender_model.field import bf16_units, default_precision
 
     return Check("bf16", True, f"{' and '.join(bf16_units()) or 'none native'}; reconstruct --precision auto is "
                  f"{default_precision()}, render --evaluator auto is {resolve_evaluator('auto')}")

@@ -48,6 +48,7 @@ import numpy as np
 from sdfrender.render.depth_normals import DepthNormals
 from sdfrender.render.empty_space import TRUSTED_DISTANCE
 
+
 class SDFEvaluator(Protocol):
     """What the tracer needs of an SDF evaluator, and nothing more. Every evaluator derives from this
     protocol and takes the defaults it does not override."""

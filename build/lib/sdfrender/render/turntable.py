@@ -91,11 +91,11 @@ class ShapeRenderer:
         ``portable``: the same images on every CPU (:func:`~sdfrender.render.evaluators.make_evaluator`);
         ``trace_settings``: the tracer's :class:`~sdfrender.render.sphere_tracer.TraceSettings` (default:
         its defaults), made finer where the rig's pixels need it."""
+        import mitsuba as mi
+
         from sdfrender.render.evaluators import make_evaluator, prepare_for_tracing
         from sdfrender.render.mesh_render import mesh_scene
         from sdfrender.render.sphere_tracer import TraceSettings
-
-        import mitsuba as mi
 
         if field is None and gt_mesh is None and isinstance(evaluator, str):
             raise RenderError("nothing to render: give a field, a mesh or both")
@@ -146,14 +146,7 @@ class ShapeRenderer:
 def write_view(folder: Path, view: ViewRender, rig: Rig) -> dict[str, float]:
     """Write one frame's EXRs and previews in place of any in ``folder``; return its image metrics
     (empty without both images)."""
-    from sdfrender.render.image_files import (
-        depth_preview,
-        error_maps,
-        normal_preview,
-        shaded_preview,
-        write_exr,
-        write_png,
-    )
+    from sdfrender.render.image_files import depth_preview, error_maps, normal_preview, shaded_preview, write_exr, write_png
 
     _remove_images(folder)  # an earlier render's, e.g. of a GT left out now
     near, far = rig.depth_range()
