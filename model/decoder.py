@@ -121,6 +121,7 @@ def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch
     plain path), or in fp32 where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD
     EPYC (values within 2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
     return (_LINEAR_POINTWISE is not None and inputs.device.type == "cpu" and inputs.dtype == weight.dtype
+            and inputs.dtype in (torch.float32, torch.bfloat16)  # oneDNN's call has no float64
             and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and weight.requires_grad)
             and not torch.is_autocast_enabled("cpu") and bias.shape[:-1].numel() == 1
             and (_native_bf16() if inputs.dtype == torch.bfloat16 else _fused_is_faster(inputs.dtype, tuple(weight.shape))))

@@ -1,7 +1,7 @@
 """The packages' imports only go down the layers, and no module imports itself back through others.
 
-Layers, top to bottom (DESIGN §2): ``cli`` -> ``demo`` -> ``eval`` -> ``render`` and ``experiment``
-(side by side: neither imports the other) -> ``data`` -> ``utils`` -> ``model``. A module may import its
+Layers, top to bottom (DESIGN §2): ``cli`` -> ``demo`` -> ``eval`` -> ``experiment`` (which fits shapes
+to images through the renderer) -> ``render`` -> ``data`` -> ``utils`` -> ``model``. A module may import its
 own package and any lower layer. ``model`` imports no ``sdfrender``, drjit or mitsuba. Every import counts,
 those inside functions too (read from the source, not from what happens to be loaded).
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from tests.paths import REPO
 
-RANK = {"utils": 0, "data": 1, "render": 2, "experiment": 2, "eval": 3, "demo": 4, "cli": 5, "__main__": 6}
+RANK = {"utils": 0, "data": 1, "render": 2, "experiment": 3, "eval": 4, "demo": 5, "cli": 6, "__main__": 7}
 
 
 def imports(path: Path) -> set[str]:

@@ -10,7 +10,13 @@ parameters live:
   t = t* - (f(x*) - f*) / (grad f(x*) . d), f* and the slope detached, has
   the value t* and the exact first-order gradient -(df/dtheta) / (grad f . d);
 - **normals** grad f / |grad f| at x = o + t d, which moves with the
-  parameters, through second derivatives (torch's double backward);
+  parameters, through second derivatives (torch's double backward). A ReLU
+  network (DeepSDF) is piecewise linear: its gradient is constant on each
+  linear region, so these normals have no derivative with respect to a code
+  (measured on the shipped default: 1e-17, while finite differences jump
+  across regions). With ``normal_spacing`` the normals are central
+  differences of f at that spacing instead, the average slope over a
+  neighbourhood of about a pixel, which moves with the code;
 - **silhouette**: on rays the tracer hits, the SDF at the hit; on rays it
   misses, the smallest SDF among ``samples`` points spread over the ray's
   chord of the unit sphere (chosen without gradients), then evaluated with
@@ -45,7 +51,7 @@ def rays_as_tensors(rays) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def differentiable_view(sdf: TorchSDF, evaluator, rays, resolution: tuple[int, int], settings=None,
-                        samples: int = 64) -> DifferentiableView:
+                        samples: int = 64, normal_spacing: float | None = None) -> DifferentiableView:
     """Trace ``rays`` (a camera's Dr.Jit origins and directions, ``resolution`` = (width, height)) through
     ``evaluator`` and attach the images to ``sdf``, the same function in torch (its parameters with
     gradients; the evaluator marches a copy without them)."""
@@ -54,26 +60,30 @@ def differentiable_view(sdf: TorchSDF, evaluator, rays, resolution: tuple[int, i
     result = trace(*rays, evaluator, resolution, settings or TraceSettings())
     origins, directions = rays_as_tensors(rays)
     hit_depth = torch.from_numpy(result.image.depth.reshape(-1).astype(np.float64))
-    return attach(sdf, origins, directions, hit_depth, samples)
+    return attach(sdf, origins, directions, hit_depth, samples, normal_spacing)
 
 
 def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_depth: torch.Tensor,
-           samples: int = 64) -> DifferentiableView:
-    """The differentiable images of rays whose hits the tracer found at ``hit_depth`` (0: a miss)."""
+           samples: int = 64, normal_spacing: float | None = None) -> DifferentiableView:
+    """The differentiable images of rays whose hits the tracer found at ``hit_depth`` (0: a miss);
+    normals from the SDF's gradient, or from central differences at ``normal_spacing``."""
     hit = hit_depth > 0
     count = len(hit)
     depth, min_sdf = origins.new_zeros(count), origins.new_zeros(count)
     normals = origins.new_zeros(count, 3)
     if hit.any():
-        o, d, t_star = origins[hit], directions[hit], hit_depth[hit]
+        o, d = origins[hit], directions[hit]
+        t_star = _newton_step(sdf, o, d, hit_depth[hit])
         at_hit = (o + t_star[:, None] * d).requires_grad_(True)
         value = _as_float64(sdf(at_hit))
         gradient, = torch.autograd.grad(value.sum(), at_hit, create_graph=True)
         slope = (gradient * d).sum(dim=-1).detach()
         t = t_star - (value - value.detach()) / slope  # the value of t*, the gradient of the hit
         moved = o + t[:, None] * d
-        moved_value = _as_float64(sdf(moved))
-        moved_gradient, = torch.autograd.grad(moved_value.sum(), moved, create_graph=True)
+        if normal_spacing is None:
+            moved_gradient, = torch.autograd.grad(_as_float64(sdf(moved)).sum(), moved, create_graph=True)
+        else:
+            moved_gradient = _central_differences(sdf, moved, normal_spacing)
         depth = depth.index_put((hit,), t)
         normals = normals.index_put((hit,), moved_gradient / moved_gradient.norm(dim=-1, keepdim=True))
         min_sdf = min_sdf.index_put((hit,), value)
@@ -81,6 +91,25 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
     if missed.any():
         min_sdf = min_sdf.index_put((missed,), _smallest_along(sdf, origins[missed], directions[missed], samples))
     return DifferentiableView(hit, depth, normals, min_sdf)
+
+
+def _newton_step(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """The tracer's hits (fp32, |f| below its tolerance) one Newton step along the ray closer to the root, in
+    the SDF's own precision (no gradients to the parameters): images of a float64 SDF are then float64-exact."""
+    points = (origins + t[:, None] * directions).requires_grad_(True)
+    value = _as_float64(sdf(points))
+    gradient, = torch.autograd.grad(value.sum(), points)
+    slope = (gradient * directions).sum(dim=-1)
+    step = torch.where(slope < -1e-3, value.detach() / slope, torch.zeros_like(slope))
+    return t - step
+
+
+def _central_differences(sdf: TorchSDF, points: torch.Tensor, spacing: float) -> torch.Tensor:
+    """(f(x + s e_i) - f(x - s e_i)) / 2s for each axis i: (N, 3), differentiable in the points and parameters."""
+    offsets = torch.eye(3, dtype=points.dtype) * spacing
+    shifted = torch.cat([points[:, None] + offsets, points[:, None] - offsets], dim=1).reshape(-1, 3)
+    values = _as_float64(sdf(shifted)).reshape(-1, 2, 3)
+    return (values[:, 0] - values[:, 1]) / (2 * spacing)
 
 
 def _smallest_along(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, samples: int) -> torch.Tensor:

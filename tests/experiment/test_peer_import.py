@@ -36,7 +36,8 @@ def query(experiment: Path, shape_id: str, points: Path, out: Path) -> np.ndarra
 
 
 def import_peer(source: Path, out: Path, *options: str) -> int:
-    return main(["import", str(source), "--out", str(out), "--quiet", *options])
+    """``sdfrender import``, meshing reconstructed codes the peer has no mesh of on a 64^3 grid (quick)."""
+    return main(["import", str(source), "--out", str(out), "--quiet", "--resolution", "64", *options])
 
 
 def train_ids(peer: str) -> list[str]:
@@ -141,7 +142,9 @@ def test_every_command_runs_on_imported_experiments(peer_dataset, tmp_path):
         experiments[peer] = tmp_path / peer
         import_peer(PEERS / peer, experiments[peer], "--data", str(peer_dataset))
     deepsdf, attention = experiments["deepsdf-small"], experiments["attention-paper-small"]
-    assert main(["evaluate", str(deepsdf), "--split", "test_split", "--quiet"]) == 0
+    rig = tmp_path / "small.json"  # a few small views: the commands' work, not their image quality, is tested
+    rig.write_text(json.dumps({"frames": 2, "elevation_deg": 20, "distance": 3.0, "fov_deg": 40, "resolution": 48}))
+    assert main(["evaluate", str(deepsdf), "--split", "test_split", "--rig", str(rig), "--quiet"]) == 0
     assert main(["evaluate", str(attention), "--split", "test_split", "--quiet", "--no-images"]) == 1  # the failed fit
     metrics = json.loads((attention / "eval" / "metrics.json").read_text())
     assert metrics["shapes"]["cc0/bob"]["status"] == "failed"
@@ -152,8 +155,8 @@ def test_every_command_runs_on_imported_experiments(peer_dataset, tmp_path):
     assert main(["render", "--experiment", str(attention), "--shape", "cc0/spot", "--frames", "1", "--resolution", "32",
                  "--quiet"]) == 0
     assert main(["compare", str(deepsdf), str(attention), "--split", "test_split", "--out", str(tmp_path / "compare")]) == 0
-    assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--quiet"]) == 0  # stores the references
-    assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--quiet"]) == 0  # and matches them
+    assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--rig", str(rig), "--quiet"]) == 0  # stores references
+    assert main(["regress", str(deepsdf), "--shapes", "cc0/spot", "--rig", str(rig), "--quiet"]) == 0  # and matches them
     # an import has no optimizer state: training refuses to resume it rather than start the optimizer afresh
     assert main(["train", "--spec", str(deepsdf / "spec.json"), "--data", str(peer_dataset), "--split", "train_split",
                  "--out", str(deepsdf), "--resume", "--quiet"]) == 2

@@ -1,0 +1,118 @@
+"""Fit a shape's code to depth, normal and silhouette images through the sphere tracer (DIST's recipe).
+
+The network stays frozen; the code (and, for locally-conditioned models, the shape's MLP) is fitted with
+Adam to the images of a set of cameras, coarse to fine: the views are rendered again and fitted at each
+resolution of ``ViewFitSpec.levels`` in turn (DIST uses an image pyramid the same way). Each iteration
+traces every view with the current code (:mod:`sdfrender.render.sphere_tracer`, without gradients) and
+attaches its images to the code (:mod:`sdfrender.render.differentiable`); the loss is
+
+    depth_weight * mean |t - t_target| + normal_weight * mean (1 - n . n_target)   (pixels hit in both)
+    + silhouette_weight * DIST's hinges on the minimum SDF along each wrongly covered ray
+    + code_regularization * |z|^2
+
+Normals are central differences of the SDF at half a pixel's footprint, since a ReLU network's own
+gradient has no derivative with respect to its code (sdfrender.render.differentiable).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import torch
+
+from sdfrender.render.differentiable import depth_loss, differentiable_view, normal_loss, silhouette_loss
+
+
+@dataclass(frozen=True)
+class ViewFitSpec:
+    levels: tuple[int, ...] = (32, 64, 128)  # image sizes, coarse to fine
+    iterations: tuple[int, ...] = (100, 60, 40)  # Adam iterations at each level
+    lr: float = 5e-3
+    depth_weight: float = 10.0  # DIST's weights: depth 10, normal 5, silhouette 1
+    normal_weight: float = 5.0
+    silhouette_weight: float = 1.0
+    code_regularization: float = 1e-4
+    seed: int = 0
+
+
+@dataclass
+class TargetView:
+    """One camera's target images, flat per pixel (row-major)."""
+
+    rays: tuple                # the camera's Dr.Jit (origins, directions)
+    resolution: tuple[int, int]
+    depth: torch.Tensor        # (N,) ray distance, 0 where there is no surface
+    normals: torch.Tensor      # (N, 3) unit normals
+    footprint: float           # a pixel's size at the shape (the rig's), for the normals' spacing
+
+    @property
+    def hit(self) -> torch.Tensor:
+        return self.depth > 0
+
+
+def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], list[TargetView]], fit: ViewFitSpec = ViewFitSpec(),
+              progress: bool = False, label: str = "views") -> tuple[object, list[float]]:
+    """A one-shape auto-decoder around the frozen ``network`` fitted to ``views_at(resolution)`` for each
+    level, starting from ``initial_codes`` (a one-shape codes state); and the loss per iteration."""
+    from tqdm import tqdm
+
+    from sdfrender.render.evaluators import TorchEvaluator
+    from sdfrender_model.field import ShapeField
+    from sdfrender_model.network import AutoDecoder
+    from sdfrender_model.random_state import private_rng
+
+    network.eval().requires_grad_(False)
+    model = AutoDecoder.one_shape(network, replace(training, code_max_norm=0.0), initial_codes)
+    optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
+    index = torch.zeros(1, dtype=torch.long)
+    losses = []
+
+    def sdf(points: torch.Tensor) -> torch.Tensor:
+        return model(points[None].float(), index)[0]
+
+    with private_rng(fit.seed):
+        bar = tqdm(total=sum(fit.iterations), desc=f"fit {label}", unit="it", disable=not progress, file=sys.stderr)
+        for level, iterations in zip(fit.levels, fit.iterations):
+            targets = views_at(level)
+            for _ in range(iterations):
+                evaluator = TorchEvaluator(ShapeField(model, 0))  # marches a copy of the current code
+                loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+                for target in targets:
+                    view = differentiable_view(sdf, evaluator, target.rays, target.resolution, normal_spacing=target.footprint / 2)
+                    loss = loss + (fit.depth_weight * depth_loss(view, target.depth)
+                                   + fit.normal_weight * normal_loss(view, target.normals, target.hit)
+                                   + fit.silhouette_weight * silhouette_loss(view, target.hit)) / len(targets)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                losses.append(loss.item())
+                bar.update()
+                bar.set_postfix(level=level, loss=f"{losses[-1]:.4f}")
+        bar.close()
+    return model.eval(), losses
+
+
+def mesh_views(mesh, rig_name_or_path: str, frames: list[int] | None = None) -> Callable[[int], list[TargetView]]:
+    """``views_at(resolution)``: Mitsuba's depth and normal images of ``mesh`` (a file, or (vertices, faces)) over
+    the rig's frames (all, or ``frames``) at that resolution."""
+    import numpy as np
+
+    from sdfrender.render.mesh_render import mesh_scene, render_mesh
+    from sdfrender.render.rigs import load_rig
+
+    base = load_rig(rig_name_or_path)
+    shape = mesh_scene(mesh)
+
+    def views_at(resolution: int) -> list[TargetView]:
+        rig = base.with_overrides(resolution=resolution)
+        views = []
+        for frame in frames if frames is not None else range(rig.frames):
+            camera = rig.camera(frame)
+            image = render_mesh(shape, camera)
+            views.append(TargetView(camera.rays, (resolution, resolution), torch.from_numpy(image.depth.reshape(-1).astype(np.float64)),
+                                    torch.from_numpy(image.normals.reshape(-1, 3).astype(np.float64)), rig.pixel_footprint()))
+        return views
+
+    return views_at
