@@ -80,7 +80,8 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                 evaluator = TorchEvaluator(ShapeField(model, 0))  # marches a copy of the current code
                 loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
                 for target in targets:
-                    view = differentiable_view(sdf, evaluator, target.rays, target.resolution, normal_spacing=target.footprint / 2)
+                    view = differentiable_view(sdf, evaluator, target.rays, target.resolution, normal_spacing=target.footprint / 2,
+                                               silhouette_rays=target.hit)
                     loss = loss + (fit.depth_weight * depth_loss(view, target.depth)
                                    + fit.normal_weight * normal_loss(view, target.normals, target.hit)
                                    + fit.silhouette_weight * silhouette_loss(view, target.hit)) / len(targets)

@@ -51,22 +51,25 @@ def rays_as_tensors(rays) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def differentiable_view(sdf: TorchSDF, evaluator, rays, resolution: tuple[int, int], settings=None,
-                        samples: int = 64, normal_spacing: float | None = None) -> DifferentiableView:
+                        samples: int = 64, normal_spacing: float | None = None,
+                        silhouette_rays: torch.Tensor | None = None) -> DifferentiableView:
     """Trace ``rays`` (a camera's Dr.Jit origins and directions, ``resolution`` = (width, height)) through
     ``evaluator`` and attach the images to ``sdf``, the same function in torch (its parameters with
-    gradients; the evaluator marches a copy without them)."""
+    gradients; the evaluator marches a copy without them). ``silhouette_rays``: the rays whose minimum
+    SDF is wanted where the trace misses (a fit's: those the target hits); by default every ray."""
     from sdfrender.render.sphere_tracer import TraceSettings, trace
 
     result = trace(*rays, evaluator, resolution, settings or TraceSettings())
     origins, directions = rays_as_tensors(rays)
     hit_depth = torch.from_numpy(result.image.depth.reshape(-1).astype(np.float64))
-    return attach(sdf, origins, directions, hit_depth, samples, normal_spacing)
+    return attach(sdf, origins, directions, hit_depth, samples, normal_spacing, silhouette_rays)
 
 
 def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_depth: torch.Tensor,
-           samples: int = 64, normal_spacing: float | None = None) -> DifferentiableView:
+           samples: int = 64, normal_spacing: float | None = None, silhouette_rays: torch.Tensor | None = None) -> DifferentiableView:
     """The differentiable images of rays whose hits the tracer found at ``hit_depth`` (0: a miss);
-    normals from the SDF's gradient, or from central differences at ``normal_spacing``."""
+    normals from the SDF's gradient, or from central differences at ``normal_spacing``; the minimum SDF
+    of the missing rays among ``silhouette_rays`` (all by default; 0 for the others)."""
     hit = hit_depth > 0
     count = len(hit)
     depth, min_sdf = origins.new_zeros(count), origins.new_zeros(count)
@@ -87,7 +90,7 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
         depth = depth.index_put((hit,), t)
         normals = normals.index_put((hit,), moved_gradient / moved_gradient.norm(dim=-1, keepdim=True))
         min_sdf = min_sdf.index_put((hit,), value)
-    missed = ~hit
+    missed = ~hit if silhouette_rays is None else ~hit & silhouette_rays
     if missed.any():
         min_sdf = min_sdf.index_put((missed,), _smallest_along(sdf, origins[missed], directions[missed], samples))
     return DifferentiableView(hit, depth, normals, min_sdf)

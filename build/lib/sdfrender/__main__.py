@@ -1,3 +1,0 @@
-from sdfrender.cli import main
-
-raise SystemExit(main())

@@ -1,2 +1,0 @@
-"""Evaluation: mesh metrics, ``evaluate`` and its report, ``compare``, visual regression. Imports
-``render``, ``experiment``, ``data``, ``utils`` and ``model``."""
