@@ -115,6 +115,8 @@ def test_export_writes_the_peers_own_files_back_and_import_of_the_export_is_exac
     after = torch.load(tmp_path / "round-trip" / "checkpoints" / "latest.pt", weights_only=True)
     assert before["shape_ids"] == after["shape_ids"] and before["spec"] == after["spec"]
     assert all(torch.equal(before["model"][name], after["model"][name]) for name in before["model"])
+    manifest = json.loads((tmp_path / "round-trip" / "reconstructions" / "test_split" / "reconstruct.json").read_text())
+    assert manifest["shapes"]["cc0/bob"]["mesh"] == "peer"  # the exported Reconstructions/.../Meshes/ file, copied
     code = "reconstructions/test_split/codes/cc0/bob.pt"
     assert torch.equal(torch.load(imported["deepsdf-small"] / code, weights_only=True)["codes"]["latent.weight"],
                        torch.load(tmp_path / "round-trip" / code, weights_only=True)["codes"]["latent.weight"])

@@ -540,7 +540,7 @@ def test_rig_values_are_checked(tmp_path):
         load_rig("turntable").with_overrides(resolution=3)
     with pytest.raises(RigError, match="frames"):
         load_rig("turntable").with_overrides(frames=0)
-    with pytest.raises(RigError, match="shipped: evaluation, regression, turntable"):
+    with pytest.raises(RigError, match="shipped: evaluation, fitting, regression, turntable"):
         load_rig("orbit")
     bad = tmp_path / "rig.json"
     bad.write_text(json.dumps({"frames": 4, "elevation_deg": 20, "distance": 0.5, "fov_deg": 40, "resolution": 64}))
