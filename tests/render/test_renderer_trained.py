@@ -31,9 +31,15 @@ def spot():
 
 @pytest.fixture(scope="module")
 def renders(spot):
-    """Per evaluator, the traced views."""
+    """Per evaluator, the traced views, each evaluator's traced when a test first asks for them."""
     rig = load_rig("turntable")
-    return {name: [ShapeRenderer(rig, spot, evaluator=name).view(frame).neural for frame in FRAMES] for name in EVALUATORS}
+
+    class Renders(dict):
+        def __missing__(self, name):
+            self[name] = [ShapeRenderer(rig, spot, evaluator=name).view(frame).neural for frame in FRAMES]
+            return self[name]
+
+    return Renders()
 
 
 def test_traced_network_matches_mitsuba_render_of_its_own_marching_cubes_mesh(spot, renders):
@@ -47,7 +53,10 @@ def test_traced_network_matches_mitsuba_render_of_its_own_marching_cubes_mesh(sp
         assert metrics["depth_abs_mean"] < 2e-3, metrics
 
 
-@pytest.mark.parametrize("name", [name for name in EVALUATORS if name != "torch"])
+# coopvec traces these views in about 20 s (Dr.Jit's LLVM matvec); it is compared with the torch module's values
+# and gradients in the default run (test_renderer.py), its images here in the slow one
+@pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.slow) if name == "coopvec" else name
+                                  for name in EVALUATORS if name != "torch"])
 def test_every_evaluator_gives_the_same_images(renders, name):
     for reference, image in zip(renders["torch"], renders[name]):
         assert (reference.hit != image.hit).mean() <= 0.001
