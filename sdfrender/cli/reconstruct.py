@@ -7,7 +7,8 @@ from pathlib import Path
 
 from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
 from sdfrender.data.splits import split_name_argument
-from sdfrender.utils.option_types import integer, number
+from sdfrender.experiment.view_fitting import ViewFitSpec
+from sdfrender.utils.option_types import checked_text, integer, number
 from sdfrender_model.fitting import FitSpec
 
 
@@ -23,10 +24,20 @@ def add_parser(commands) -> None:
     fitter.add_argument("--split", default="test", type=split_name_argument,
                         help="split of the dataset to reconstruct (default: test)")
     fitter.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
-    fitter.add_argument("--input", choices=["sdf", "points", "learned"], default="sdf",
+    fitter.add_argument("--input", choices=["sdf", "points", "views", "learned"], default="sdf",
                         help="sdf: fit the SDF samples; points: fit the surface point cloud with normals "
-                        "(0 on the points, +-0.005 along the normals); learned: no fitting, mesh the codes learned "
-                        "in training (training shapes only) (default: sdf)")
+                        "(0 on the points, +-0.005 along the normals); views: fit depth, normal and silhouette images "
+                        "of the dataset's mesh over --rig through the sphere tracer, from the mean code; learned: no "
+                        "fitting, mesh the codes learned in training (training shapes only) (default: sdf)")
+    view_defaults = ViewFitSpec()
+    fitter.add_argument("--rig", default=view_defaults.rig,
+                        help=f"--input views: shipped rig name or rig JSON of the views (default: {view_defaults.rig})")
+    fitter.add_argument("--views", type=integer(minimum=1), help="--input views: the rig's first this many frames "
+                        "(1: completion from a single view; default: all)")
+    fitter.add_argument("--schedule", type=checked_text(_schedule_problem, "schedule"),
+                        default=",".join(f"{size}:{count}" for size, count in zip(view_defaults.levels, view_defaults.iterations)),
+                        help="--input views: image size:iterations per level, coarse to fine "
+                        f"(default: {','.join(f'{size}:{count}' for size, count in zip(view_defaults.levels, view_defaults.iterations))})")
     fitter.add_argument("--iterations", type=integer(minimum=1), default=fit_defaults.iterations,
                         help=f"Adam iterations, at least 1; lr drops 10x half-way (default: {fit_defaults.iterations})")
     fitter.add_argument("--samples", type=integer(minimum=2, multiple_of=2), default=fit_defaults.samples,
@@ -44,12 +55,34 @@ def add_parser(commands) -> None:
     fitter.set_defaults(run=run)
 
 
+def _schedule_problem(text) -> str | None:
+    """Why ``text`` is no ``size:iterations,...`` schedule, or None."""
+    try:
+        levels = [tuple(int(number) for number in level.split(":")) for level in text.split(",")]
+    except ValueError:
+        levels = []
+    if not levels or any(len(level) != 2 or not 8 <= level[0] <= 1024 or level[1] < 1 for level in levels):
+        return "size:iterations pairs separated by commas, each size in [8, 1024] and at least 1 iteration, e.g. 32:100,64:60"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.render.rigs import load_rig
     from sdfrender_model.field import default_precision
 
     precision = default_precision() if args.precision == "auto" else args.precision
-    fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2, precision=precision)
+    if args.input == "views":
+        from sdfrender.render.backend import use_backend
+
+        load_rig(args.rig)  # a bad rig is refused before any shape is fitted
+        use_backend("auto")  # the views are traced and rendered in Dr.Jit and Mitsuba
+        levels = [tuple(int(number) for number in level.split(":")) for level in args.schedule.split(",")]
+        fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
+                          rig=args.rig, views=args.views or 0)
+    else:
+        fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
+                      precision=precision)
     manifest = reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit,
                            args.original_frame, progress=not args.quiet)
     return report_reconstruction(args.experiment, args.split, manifest)

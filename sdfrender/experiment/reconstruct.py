@@ -56,11 +56,11 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
 
     model, trained_ids, spec = trained
     manifest = _read_manifest(layout)
-    settings = {"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}
+    settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
-    precision = fit.precision if fit is not None else default_precision()
+    precision = getattr(fit, "precision", None) or default_precision()  # view fits have none: they mesh as learned codes do
     bar = tqdm(shape_ids, desc=f"reconstruct {layout.split}", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
@@ -70,13 +70,17 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
         try:
             normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
                 if original_frame else None
-            samples = None if source == "learned" else _fit_samples(dataset, shape_id, source)
+            samples = None if source in ("learned", "views") else _fit_samples(dataset, shape_id, source)
+            if source == "views" and not dataset.mesh(shape_id).is_file():
+                raise OSError(f"{dataset.mesh(shape_id)}: missing (the views are rendered from the dataset's mesh)")
         except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
             manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
             bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
             write_json(layout.manifest, manifest)
             continue
-        if samples is None:
+        if source == "views":
+            fitted, losses = _view_fit(model, spec, dataset.mesh(shape_id), fit, progress, shape_id)
+        elif samples is None:
             fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
         else:
             fitted, losses = fit_shape(model.network, spec.training, *samples, fit)
@@ -110,6 +114,15 @@ def _read_manifest(layout: ReconstructionLayout) -> dict:
     except (OSError, ValueError, TypeError, AttributeError):
         raise ReconstructError(f"{layout.manifest}: unreadable manifest; delete {layout.root} to reconstruct the split again") from None
     return manifest
+
+
+def _view_fit(model, spec, mesh: Path, fit, progress: bool, shape_id: str):
+    """A shape's code fitted from the mean code to Mitsuba's images of its mesh over the fit's rig."""
+    from sdfrender.experiment.view_fitting import fit_views, mean_codes, mesh_views
+    from sdfrender.render.rigs import load_rig
+
+    frames = list(range(fit.views or load_rig(fit.rig).frames))
+    return fit_views(model.network, spec.training, mean_codes(model), mesh_views(mesh, fit.rig, frames), fit, progress, shape_id)
 
 
 def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):

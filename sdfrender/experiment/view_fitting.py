@@ -29,6 +29,8 @@ from sdfrender.render.differentiable import depth_loss, differentiable_view, nor
 class ViewFitSpec:
     levels: tuple[int, ...] = (32, 64, 128)  # image sizes, coarse to fine
     iterations: tuple[int, ...] = (100, 60, 40)  # Adam iterations at each level
+    rig: str = "fitting"  # the views (reconstruct --input views renders the dataset's mesh over them)
+    views: int = 0  # the rig's first this many frames; 0: all of them
     lr: float = 5e-3
     depth_weight: float = 10.0  # DIST's weights: depth 10, normal 5, silhouette 1
     normal_weight: float = 5.0
@@ -93,6 +95,11 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                 bar.set_postfix(level=level, loss=f"{losses[-1]:.4f}")
         bar.close()
     return model.eval(), losses
+
+
+def mean_codes(model) -> dict[str, torch.Tensor]:
+    """The mean of a trained model's codes (and local MLPs), as a one-shape codes state: where a fit starts."""
+    return {name: value.detach().mean(dim=0, keepdim=True) for name, value in model.codes.state_dict().items()}
 
 
 def mesh_views(mesh, rig_name_or_path: str, frames: list[int] | None = None) -> Callable[[int], list[TargetView]]:

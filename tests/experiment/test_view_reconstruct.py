@@ -1,0 +1,50 @@
+"""``reconstruct --input views``: a code fitted to Mitsuba's images of the dataset's mesh through the tracer."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from sdfrender.cli import main
+from sdfrender.demo import install_shipped
+from sdfrender.experiment.shipped_default import shipped_experiment
+
+
+@pytest.fixture(scope="module")
+def spot_dataset(shipped_meshes, tmp_path_factory):
+    root = tmp_path_factory.mktemp("spot")
+    (root / "in" / "cc0").mkdir(parents=True)
+    shutil.copy(shipped_meshes / "cc0" / "spot.obj", root / "in" / "cc0" / "spot.obj")
+    assert main(["prepare", str(root / "in" / "cc0"), "--out", str(root / "data"), "--samples", "2000",
+                 "--surface-samples", "2000", "--test-fraction", "0", "--quiet"]) == 0
+    return root / "data"
+
+
+def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
+    shipped_experiment()
+    experiment = tmp_path / "exp"
+    install_shipped(experiment)
+    arguments = ["reconstruct", str(experiment), "--data", str(spot_dataset), "--split", "train", "--input", "views",
+                 "--views", "2", "--schedule", "16:4,24:2", "--resolution", "32", "--quiet"]
+    assert main(arguments) == 0
+    split = experiment / "reconstructions" / "train"
+    manifest = json.loads((split / "reconstruct.json").read_text())
+    assert manifest["settings"]["input"] == "views" and manifest["settings"]["fit"]["levels"] == [16, 24]
+    assert manifest["shapes"]["cc0/spot"]["status"] == "ok" and (split / "meshes" / "cc0" / "spot.ply").is_file()
+    import torch
+
+    losses = torch.load(split / "codes" / "cc0" / "spot.pt", weights_only=True)["losses"]
+    assert len(losses) == 6 and losses[-1] < losses[0]  # the fit lowers the image loss from the mean code
+    assert main(arguments) == 0  # resumed: the finished shape is kept
+
+
+def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
+    experiment = tmp_path / "exp"
+    install_shipped(experiment)
+    for option, value, named in (("--rig", "no-such-rig", "no-such-rig"), ("--schedule", "16:0", "--schedule"),
+                                 ("--views", "0", "--views")):
+        status = main(["reconstruct", str(experiment), "--input", "views", "--split", "train", option, value, "--quiet"])
+        assert status == 2 and named in capsys.readouterr().err
+        assert not (experiment / "reconstructions").exists()
