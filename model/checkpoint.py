@@ -49,11 +49,14 @@ def atomic_write(path: Path, write) -> None:
 
 
 def save_checkpoint(experiment: Path, spec: ExperimentSpec, shape_ids: list[str], epoch: int,
-                    model: AutoDecoder, optimizer: torch.optim.Optimizer, loss: float) -> None:
+                    model: AutoDecoder, optimizer: torch.optim.Optimizer | None, loss: float) -> None:
+    """The checkpoint; without an optimizer (an imported model) it has no optimizer state and cannot be resumed."""
     state = {
         "format": CHECKPOINT_FORMAT, "spec": spec.to_dict(), "shape_ids": shape_ids, "epoch": epoch, "loss": loss,
-        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model": model.state_dict(),
     }
+    if optimizer is not None:
+        state["optimizer"] = optimizer.state_dict()
     atomic_write(checkpoint_path(experiment), lambda temporary: torch.save(state, temporary))
 
 
@@ -131,13 +134,17 @@ def check_same_network(state: dict, spec: ExperimentSpec, where: Path) -> None:
 
 def load_trained(experiment: Path) -> tuple[AutoDecoder, list[str], ExperimentSpec]:
     """The trained auto-decoder of an experiment, its shape ids and spec."""
-    state = read_checkpoint(experiment)
-    spec = spec_from_dict(state["spec"], str(checkpoint_path(experiment)))
+    return trained_from_state(read_checkpoint(experiment), checkpoint_path(experiment))
+
+
+def trained_from_state(state: dict, where: Path) -> tuple[AutoDecoder, list[str], ExperimentSpec]:
+    """:func:`load_trained` of a checkpoint already read (:func:`read_checkpoint`) from ``where``."""
+    spec = spec_from_dict(state["spec"], str(where))
     model = AutoDecoder.build(spec.network, spec.training, len(state["shape_ids"]))
     try:
         model.load_state_dict(state["model"])
     except (RuntimeError, TypeError, AttributeError) as error:
-        raise CheckpointError(f"{checkpoint_path(experiment)}: weights do not fit the saved spec ({str(error).splitlines()[0]})") from None
+        raise CheckpointError(f"{where}: weights do not fit the saved spec ({str(error).splitlines()[0]})") from None
     return model.eval(), list(state["shape_ids"]), spec
 
 

@@ -43,21 +43,15 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
-    from sdfrender.experiment.layout import ReconstructionLayout
     from sdfrender.experiment.peer_experiments import import_experiment
 
     record = import_experiment(args.source, args.out, args.data, args.checkpoint, args.split, args.resolution, not args.quiet)
     print(f"imported {record['architecture']} experiment {args.source} (epoch {record['epoch']}) into {args.out}")
     for note in record["notes"]:
         print(f"  note: {note}")
-    manifest = ReconstructionLayout(args.out, record["reconstructions_split"]).manifest
-    failed = []
-    if manifest.is_file():
-        shapes = json.loads(manifest.read_text())["shapes"]
-        failed = [entry["error"] for entry in shapes.values() if entry["status"] != "ok"]
-        print(f"  {len(shapes)} reconstructed codes of split {record['reconstructions_split']!r}, {len(failed)} without a surface")
-    for error in failed:
+    if record["reconstructed"]:
+        print(f"  {len(record['reconstructed'])} reconstructed codes of split {record['reconstructions_split']!r}, "
+              f"{len(record['failed'])} without a surface")
+    for error in record["failed"]:
         print(f"  failed: {error}")
-    return EXIT_FAILURES if failed else EXIT_OK
+    return EXIT_FAILURES if record["failed"] else EXIT_OK

@@ -55,13 +55,19 @@ def add_parser(commands) -> None:
     fitter.set_defaults(run=run)
 
 
-def _schedule_problem(text) -> str | None:
-    """Why ``text`` is no ``size:iterations,...`` schedule, or None."""
+def _schedule_levels(text: str) -> list[tuple[int, int]] | None:
+    """The (image size, iterations) levels of a ``size:iterations,...`` schedule, or None where it is none."""
     try:
         levels = [tuple(int(number) for number in level.split(":")) for level in text.split(",")]
     except ValueError:
-        levels = []
+        return None
     if not levels or any(len(level) != 2 or not 8 <= level[0] <= 1024 or level[1] < 1 for level in levels):
+        return None
+    return levels
+
+
+def _schedule_problem(text) -> str | None:
+    if _schedule_levels(text) is None:
         return "size:iterations pairs separated by commas, each size in [8, 1024] and at least 1 iteration, e.g. 32:100,64:60"
     return None
 
@@ -77,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
         load_rig(args.rig)  # a bad rig is refused before any shape is fitted
         use_backend("auto")  # the views are traced and rendered in Dr.Jit and Mitsuba
-        levels = [tuple(int(number) for number in level.split(":")) for level in args.schedule.split(",")]
+        levels = _schedule_levels(args.schedule)
         fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                           rig=args.rig, views=args.views or 0)
     else:

@@ -80,7 +80,8 @@ def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSumm
     if layout.root.exists() and not layout.root.is_dir():
         raise PrepareError(f"{layout.root}: --out must be a folder, and this is a file")
     shapes, source_errors = find_shapes(config.sources)
-    listed = _listed_shapes(config.split_file)
+    split_documents = [read_split(path) for path in config.split_file]
+    listed = [shape_id for document in split_documents for shape_id in split_shape_ids(document)] if split_documents else None
     if config.deepsdf_data is not None and (listed is None or not Path(config.deepsdf_data).is_dir()):
         raise PrepareError(f"--deepsdf-data {config.deepsdf_data}: " + ("needs --split-file (DeepSDF's folders are named by "
                            "the split files' dataset key)" if listed is None else "no such folder"))
@@ -107,7 +108,8 @@ def prepare_dataset(config: PrepareConfig, progress: bool = True) -> PrepareSumm
         summary.skipped = len(shapes) - len(todo)
         if summary.skipped:
             print(f"{summary.skipped} shapes already prepared in {layout.root}, skipping them")
-        for record in _run_jobs(todo, layout, config, progress):
+        keys = dataset_keys(split_documents) if config.deepsdf_data else {}  # DeepSDF's folders are named by them
+        for record in _run_jobs(todo, layout, config, keys, progress):
             manifest["shapes"][record["shape_id"]] = record
             write_json(layout.manifest, manifest)
             if record["status"] == "ok":
@@ -183,7 +185,9 @@ def prepare_shape(shape: ShapeSource, root: Path, sampling: SamplingConfig, seed
     }
 
 
-def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareConfig, progress: bool):
+def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareConfig, keys: dict[str, str], progress: bool):
+    """Prepare ``todo`` in worker processes, yielding each shape's record; with ``--deepsdf-data``, ``keys`` gives each
+    shape's dataset key."""
     from tqdm import tqdm
 
     workers = max(1, min(config.workers, len(todo)))
@@ -195,9 +199,9 @@ def _run_jobs(todo: list[ShapeSource], layout: DatasetLayout, config: PrepareCon
         initializer=_init_worker,
         initargs=(os.getpid(), max(1, (os.cpu_count() or 1) // workers)),
     ) as pool:
-        keys = dataset_keys([read_split(path) for path in config.split_file]) if config.deepsdf_data else {}
         futures = {pool.submit(prepare_shape, shape, layout.root, config.sampling, config.seed,
-                               DeepSDFShape.of(config.deepsdf_data, keys[shape.shape_id], shape.shape_id) if keys else None): shape
+                               DeepSDFShape.of(config.deepsdf_data, keys[shape.shape_id], shape.shape_id)
+                               if config.deepsdf_data else None): shape
                    for shape in todo}
         try:
             for future in as_completed(futures):
@@ -274,12 +278,6 @@ def _open_manifest(layout: DatasetLayout, config: PrepareConfig) -> dict:
             )
         return fresh
     return manifest
-
-
-def _listed_shapes(split_files: list[Path]) -> list[str] | None:
-    if not split_files:
-        return None
-    return [shape_id for path in split_files for shape_id in split_shape_ids(read_split(path))]
 
 
 def _nothing_to_do(layout: DatasetLayout, config: PrepareConfig, shapes: list[ShapeSource], listed) -> bool:

@@ -108,7 +108,7 @@ def _header(experiment: Path, metrics: dict) -> str:
 
 def _import_notes(experiment: Path) -> str:
     """Where an imported experiment came from and what its import changed (``import.json``), as a paragraph."""
-    record = experiment / "import.json"
+    record = ExperimentLayout(experiment).import_record
     try:
         imported = json.loads(record.read_text()) if record.is_file() else None
     except (OSError, ValueError):

@@ -6,6 +6,7 @@
     EXP/checkpoints/latest.pt          network, codes, optimizer, epoch (sdfrender_model.checkpoint)
     EXP/logs/train.jsonl, tensorboard/ training curves (sdfrender_model.checkpoint)
     EXP/dataset.json                   the dataset it was trained on: {"data": <folder>, "split": <name>}
+    EXP/import.json                    where an imported experiment came from (sdfrender.experiment.peer_experiments)
     EXP/reconstructions/<split>/       codes/, meshes/, meshes_original/, reconstruct.json
     EXP/renders/<class>/<id>/<rig>/    sdfrender render
     EXP/eval/                          metrics.json, metrics.csv, report.html, renders/<class>/<id>/
@@ -81,6 +82,10 @@ class ExperimentLayout:
     :mod:`sdfrender_model.checkpoint`)."""
 
     root: Path
+
+    @property
+    def import_record(self) -> Path:
+        return self.root / "import.json"
 
     def reconstructions(self, split: str) -> ReconstructionLayout:
         return ReconstructionLayout(self.root, split)

@@ -11,7 +11,6 @@ is read and checked before the first is written.
 
 from __future__ import annotations
 
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +23,9 @@ from sdfrender.experiment.deepsdf_format import (
     PeerFormatError, code_rows, peer_network, peer_specs, peer_state, peer_training, read_specs, sdfrender_state,
     split_in_peer_order,
 )
-from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
-from sdfrender.utils.atomic_io import atomic_open, write_json, write_ply
+from sdfrender.experiment.layout import ExperimentLayout, ReconstructionLayout, record_dataset
+from sdfrender.utils.atomic_io import atomic_open, copy_file, write_json, write_ply
 from sdfrender.utils.folder_lock import exclusive_folder
-
-IMPORT_RECORD = "import.json"
 
 
 @dataclass
@@ -43,7 +40,7 @@ def import_experiment(source: Path, out: Path, data: Path | None = None, checkpo
     """Import the DeepSDF-style experiment ``source`` into ``out``; return the import record. The peer's
     reconstructions are filed under ``split``, by default the name of its test split file (``prepare
     --split-file`` names a dataset's splits so)."""
-    from sdfrender_model.checkpoint import CHECKPOINT_FORMAT, checkpoint_path, load_tensors, write_spec
+    from sdfrender_model.checkpoint import checkpoint_path, load_tensors, save_checkpoint, write_spec
     from sdfrender_model.network import AutoDecoder
     from sdfrender_model.spec import ExperimentSpec
 
@@ -74,30 +71,31 @@ def import_experiment(source: Path, out: Path, data: Path | None = None, checkpo
     record = {"source": str(source.resolve()), "architecture": specs["NetworkArch"], "checkpoint": checkpoint, "epoch": epoch,
               "train_split": specs.get("TrainSplit"), "test_split": specs.get("TestSplit"), "reconstructions_split": split,
               "reconstructed": [shape.shape_id for shape in reconstructed], "notes": peer.notes}
+    layout = ExperimentLayout(out)
 
     with exclusive_folder(out, "import"):
         if checkpoint_path(out).exists():
             raise PeerFormatError(f"{out} already holds an experiment's checkpoint; import into a new folder")
         write_spec(out, spec)
-        with atomic_open(checkpoint_path(out)) as handle:
-            torch.save({"format": CHECKPOINT_FORMAT, "spec": spec.to_dict(), "shape_ids": train_ids, "epoch": epoch or 0,
-                        "loss": float("nan"), "model": model.state_dict()}, handle)
+        save_checkpoint(out, spec, train_ids, epoch or 0, model, None, float("nan"))
         if data is not None:
             record_dataset(out, data, Path(specs["TrainSplit"]).stem)
-        _write_reconstructions(ReconstructionLayout(out, split), model, spec, reconstructed, record, resolution, progress)
-        write_json(out / IMPORT_RECORD, record)
+        record["failed"] = _write_reconstructions(layout.reconstructions(split), model, spec, reconstructed, record, resolution,
+                                                  progress)
+        write_json(layout.import_record, record)
     return record
 
 
 def export_experiment(experiment: Path, out: Path) -> dict:
     """Write the DeepSDF-format experiment of ``experiment`` (a DeepSDF-architecture network) into ``out``."""
     from sdfrender.experiment.shapes import reconstructed_field, reconstructed_ids
-    from sdfrender_model.checkpoint import load_trained, read_checkpoint
+    from sdfrender_model.checkpoint import checkpoint_path, read_checkpoint, trained_from_state
 
     experiment, out = Path(experiment), Path(out)
-    model, shape_ids, spec = load_trained(experiment)
+    state = read_checkpoint(experiment)
+    model, shape_ids, spec = trained_from_state(state, checkpoint_path(experiment))
     specs = peer_specs(spec.network, spec.training, "train_split.json", "test_split.json")
-    epoch = int(read_checkpoint(experiment).get("epoch") or 0)
+    epoch = int(state.get("epoch") or 0)
     document, order = split_in_peer_order(shape_ids)
     dataset = next(iter(document))
     latent = model.codes.latent.weight.detach()[order].clone()
@@ -118,9 +116,7 @@ def export_experiment(experiment: Path, out: Path) -> dict:
             with atomic_open(shape_path(out / "Reconstructions" / str(epoch) / "Codes" / dataset, shape_id, ".pth")) as handle:
                 torch.save(code, handle)
             if mesh.is_file():
-                target = shape_path(out / "Reconstructions" / str(epoch) / "Meshes" / dataset, shape_id, ".ply")
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(mesh, target)
+                copy_file(mesh, shape_path(out / "Reconstructions" / str(epoch) / "Meshes" / dataset, shape_id, ".ply"))
     return {"out": str(out), "shapes": len(shape_ids), "reconstructed": sorted(reconstructed), "epoch": epoch}
 
 
@@ -182,8 +178,9 @@ def _reconstructions(source: Path, specs: dict, epoch: int, latent_size: int) ->
 
 
 def _write_reconstructions(layout: ReconstructionLayout, model, spec, shapes: list[ImportedShape], record: dict,
-                           resolution: int, progress: bool) -> None:
-    """The imported codes as reconstructions of ``layout.split``, each with its mesh (the peer's, or one made here)."""
+                           resolution: int, progress: bool) -> list[str]:
+    """The imported codes as reconstructions of ``layout.split``, each with its mesh (the peer's, or one made here);
+    the errors of those that have no surface."""
     from tqdm import tqdm
 
     from sdfrender_model.field import ShapeField, default_precision
@@ -191,7 +188,7 @@ def _write_reconstructions(layout: ReconstructionLayout, model, spec, shapes: li
     from sdfrender_model.network import AutoDecoder
 
     if not shapes:
-        return
+        return []
     manifest = {"settings": {"input": "imported", "resolution": resolution, "fit": None, "source": record["source"]}, "shapes": {}}
     for shape in tqdm(shapes, desc="import reconstructions", unit="shape", disable=not progress, file=sys.stderr):
         fitted = AutoDecoder.one_shape(model.network, spec.training, {"latent.weight": shape.code})
@@ -199,8 +196,7 @@ def _write_reconstructions(layout: ReconstructionLayout, model, spec, shapes: li
             torch.save({"codes": fitted.codes.state_dict(), "losses": []}, handle)
         entry = {"status": "ok", "fit_loss": None, "mesh": "peer" if shape.mesh else "marching cubes"}
         if shape.mesh is not None:
-            layout.mesh(shape.shape_id).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(shape.mesh, layout.mesh(shape.shape_id))
+            copy_file(shape.mesh, layout.mesh(shape.shape_id))
         else:
             mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(default_precision(), resolution), resolution)
             entry.update(evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
@@ -210,6 +206,7 @@ def _write_reconstructions(layout: ReconstructionLayout, model, spec, shapes: li
                 entry.update(status="failed", error=f"{shape.shape_id}: {mesh.message} (the imported code)")
         manifest["shapes"][shape.shape_id] = entry
     write_json(layout.manifest, manifest)
+    return [entry["error"] for entry in manifest["shapes"].values() if entry["status"] != "ok"]
 
 
 def _first_problem(error: RuntimeError) -> str:

@@ -51,7 +51,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
 
     from sdfrender_model.array_files import read_npz
     from sdfrender_model.field import ShapeField, default_precision
-    from sdfrender_model.fitting import fit_shape
+    from sdfrender_model.fitting import FitSpec, fit_shape
     from sdfrender_model.meshing import extract_mesh
 
     model, trained_ids, spec = trained
@@ -60,7 +60,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
-    precision = getattr(fit, "precision", None) or default_precision()  # view fits have none: they mesh as learned codes do
+    precision = fit.precision if isinstance(fit, FitSpec) else default_precision()  # view fits and learned codes have none
     bar = tqdm(shape_ids, desc=f"reconstruct {layout.split}", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():

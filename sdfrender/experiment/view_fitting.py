@@ -66,6 +66,7 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
     from sdfrender_model.random_state import private_rng
 
     network.eval().requires_grad_(False)
+    # the code unbounded while it is fitted, as DeepSDF's reconstruction fits codes
     model = AutoDecoder.one_shape(network, replace(training, code_max_norm=0.0), initial_codes)
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
     index = torch.zeros(1, dtype=torch.long)

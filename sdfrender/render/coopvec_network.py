@@ -36,9 +36,9 @@ class CoopVecNetwork:
     def __init__(self, tensors: dict[str, np.ndarray], spec, layout: str = "inference"):
         import mitsuba as mi
 
-        if unported_options(spec):
-            raise SpecError(f"the coopvec evaluator does not compute this network's {', '.join(unported_options(spec))}; "
-                            "use --evaluator torch")
+        unported = unported_options(spec)
+        if unported:
+            raise SpecError(f"the coopvec evaluator does not compute this network's {', '.join(unported)}; use --evaluator torch")
 
         self.spec, self.layout = spec, layout
         self.Float, self.TensorXf = mi.Float, mi.TensorXf

@@ -78,13 +78,13 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
         o, d = origins[hit], directions[hit]
         t_star = _newton_step(sdf, o, d, hit_depth[hit])
         at_hit = (o + t_star[:, None] * d).requires_grad_(True)
-        value = _as_float64(sdf(at_hit))
+        value = sdf(at_hit).double()
         gradient, = torch.autograd.grad(value.sum(), at_hit, create_graph=True)
         slope = (gradient * d).sum(dim=-1).detach()
         t = t_star - (value - value.detach()) / slope  # the value of t*, the gradient of the hit
         moved = o + t[:, None] * d
         if normal_spacing is None:
-            moved_gradient, = torch.autograd.grad(_as_float64(sdf(moved)).sum(), moved, create_graph=True)
+            moved_gradient, = torch.autograd.grad(sdf(moved).double().sum(), moved, create_graph=True)
         else:
             moved_gradient = _central_differences(sdf, moved, normal_spacing)
         depth = depth.index_put((hit,), t)
@@ -100,7 +100,7 @@ def _newton_step(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor,
     """The tracer's hits (fp32, |f| below its tolerance) one Newton step along the ray closer to the root, in
     the SDF's own precision (no gradients to the parameters): images of a float64 SDF are then float64-exact."""
     points = (origins + t[:, None] * directions).requires_grad_(True)
-    value = _as_float64(sdf(points))
+    value = sdf(points).double()
     gradient, = torch.autograd.grad(value.sum(), points)
     slope = (gradient * directions).sum(dim=-1)
     step = torch.where(slope < -1e-3, value.detach() / slope, torch.zeros_like(slope))
@@ -111,7 +111,7 @@ def _central_differences(sdf: TorchSDF, points: torch.Tensor, spacing: float) ->
     """(f(x + s e_i) - f(x - s e_i)) / 2s for each axis i: (N, 3), differentiable in the points and parameters."""
     offsets = torch.eye(3, dtype=points.dtype) * spacing
     shifted = torch.cat([points[:, None] + offsets, points[:, None] - offsets], dim=1).reshape(-1, 3)
-    values = _as_float64(sdf(shifted)).reshape(-1, 2, 3)
+    values = sdf(shifted).double().reshape(-1, 2, 3)
     return (values[:, 0] - values[:, 1]) / (2 * spacing)
 
 
@@ -126,13 +126,9 @@ def _smallest_along(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tens
     fraction = (torch.arange(samples, dtype=origins.dtype) + 0.5) / samples
     ts = near[:, None] + (far - near)[:, None] * fraction
     with torch.no_grad():
-        values = _as_float64(sdf((origins[:, None] + ts[..., None] * directions[:, None]).reshape(-1, 3))).reshape(-1, samples)
+        values = sdf((origins[:, None] + ts[..., None] * directions[:, None]).reshape(-1, 3)).double().reshape(-1, samples)
     t = ts.gather(1, values.argmin(dim=1, keepdim=True))[:, 0]
-    return _as_float64(sdf(origins + t[:, None] * directions))
-
-
-def _as_float64(values: torch.Tensor) -> torch.Tensor:
-    return values.to(torch.float64)
+    return sdf(origins + t[:, None] * directions).double()
 
 
 def depth_loss(view: DifferentiableView, target_depth: torch.Tensor) -> torch.Tensor:

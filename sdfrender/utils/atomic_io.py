@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Iterator
@@ -52,6 +53,12 @@ def write_json(path: Path | str, data) -> None:
 def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
     with atomic_open(path, "wb") as handle:
         np.savez(handle, **arrays)
+
+
+def copy_file(source: Path | str, target: Path | str) -> None:
+    """``source``'s bytes as ``target``, written as every other output is (a temporary, then a rename)."""
+    with open(source, "rb") as original, atomic_open(target, "wb") as handle:
+        shutil.copyfileobj(original, handle)
 
 
 def write_npy(path: Path | str, array: np.ndarray) -> None:
