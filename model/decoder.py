@@ -116,10 +116,9 @@ _LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torc
 
 def _fuses_bias_and_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu_dropout: ReluDropout) -> bool:
     """Whether a hidden layer runs as one oneDNN call: inference on the CPU (no weight needs a gradient,
-    no dropout, one bias for all points) in bf16 where the CPU computes it natively, where it made SDF
-    calls 1.17-1.27x faster with the same values (elsewhere oneDNN has no such call: bf16 takes the
-    plain path), or in fp32 where it is the faster here: 1.22-1.34x for whole fp32 SDF calls on an AMD
-    EPYC (values within 2e-7), slower on an Intel CPU with AMX (bench/HISTORY.md)."""
+    no dropout, one bias for all points) in bf16 where the CPU computes it natively (elsewhere oneDNN
+    has no such call: bf16 takes the plain path), and in fp32 where it beats addmm and a ReLU on this
+    CPU (:func:`_fused_is_faster`: faster on some CPUs, slower on others; bench/HISTORY.md)."""
     return (_LINEAR_POINTWISE is not None and inputs.device.type == "cpu" and inputs.dtype == weight.dtype
             and inputs.dtype in (torch.float32, torch.bfloat16)  # oneDNN's call has no float64
             and relu_dropout.output_scale == 1.0 and not (torch.is_grad_enabled() and weight.requires_grad)
@@ -191,8 +190,7 @@ def _fused_linear_relu(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.T
 
 class _FusedLinearRelu(torch.autograd.Function):
     """The fused layer with a backward pass for its inputs and bias (not its weight), whose matmul
-    is oneDNN's too: normals 1.3x faster on the paper-size DeepSDF than through addmm's backward
-    (bench/HISTORY.md)."""
+    is oneDNN's too, faster than addmm's backward (bench/HISTORY.md)."""
 
     @staticmethod
     def forward(ctx, inputs, weight, bias):

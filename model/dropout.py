@@ -39,7 +39,7 @@ class ReluDropout(nn.Module):
         """relu(x), in training with elements dropped but the rest *not* scaled (see ``output_scale``)."""
         if self.output_scale == 1.0:
             # in place where no graph is recorded (inference): x is the layer's fresh output, and a new
-            # tensor per layer made bf16 inference after a linear layer 2.5x slower here (allocation)
+            # tensor per layer would be allocated for nothing
             return torch.relu(x) if torch.is_grad_enabled() and x.requires_grad else x.relu_()
         if x.device.type == "cpu":
             keep = torch.ge(_random_bytes(x.shape), self.threshold, out=torch.empty_like(x))

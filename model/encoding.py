@@ -9,10 +9,8 @@ per batch, so a point's features never depend on the other points in its batch
 The encoding runs in the points' precision, and the layers that read it
 (:func:`point_linear`) multiply it in that precision: bf16 inference keeps
 the points in fp32, since rounded to bf16's 8 significant bits a coordinate
-near 0.5 moves by up to 0.002, which was most of bf16's SDF error: 1.5e-3
-of 1.8e-3 near the surface of a paper-size DeepSDF; with fp32 points the
-largest error there fell to 6.8e-4, and on the shipped model from 2.9e-3 to
-1.3e-3 (measured).
+near 0.5 moves by up to 0.002, which would be most of bf16's SDF error near
+the surface (bench/HISTORY.md).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from .grouped_inference import GroupedDecoder, morton_order
 from .network import AutoDecoder, SDFNetwork
 
 BF16_BATCH_MULTIPLE = 256  # bf16 batches are padded to a multiple of this many points: oneDNN builds
-# its AMX kernels for each new batch size (about 17 ms for the 8 x 512 network, measured), and a
+# its AMX kernels for each new batch size (milliseconds each), and a
 # sphere tracer's ray counts change every step; fp32 pays no such cost, so it is not padded
 
 

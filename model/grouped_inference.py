@@ -15,10 +15,8 @@ left out of a run's matmuls, and neither changes a value beyond rounding:
   (each weight times the largest or smallest value its input takes in the
   run, by the weight's sign, plus the bias) proves some of its units
   inactive at every point of the run; their rows are left out of the matmul.
-  In compact runs of the paper-size airplane's turntable it proves 75% of
-  the units that are inactive (the shipped model: 84%): a turntable frame
-  takes 0.73 of the multiply-adds and is 1.11-1.12x faster
-  (bench/HISTORY.md). Spread-out runs, such as most of a single frame's,
+  In compact runs it proves most of the inactive units (bench/HISTORY.md
+  has the fractions and the speed-up). Spread-out runs, such as most of a single frame's,
   skip it (``MAX_FIRST_ACTIVE``). The bound rounds like the matmul: a unit
   it leaves out is at most a rounding error above zero anywhere in the run.
 
@@ -27,9 +25,8 @@ rows of its activations. The runs of a call go through the network layer by
 layer, so one product gives every run's bound. A gradient with respect to the
 points goes back through each run's active units alone, so the normals'
 backward pass costs less than its forward pass. It is computed in the
-forward pass, so nothing per layer is kept for autograd's backward pass (a
-paper-size normal pass of 2^17 points: 90 MB against 677 MB, the same
-gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder`
+forward pass, so nothing per layer is kept for autograd's backward pass
+(several times less memory, the same gradients bit for bit; bench/HISTORY.md). A :class:`GroupedDecoder`
 evaluates the points in the order given; :class:`sdfrender_model.field.ShapeField`
 sorts them in Morton order first (:func:`morton_order`).
 """
@@ -48,8 +45,7 @@ MORTON_BITS = 10  # bits per axis of the Morton code that orders points over [-1
 # Where the bound does not pay, a run skips it: its small calls cost more than it saves there
 MIN_BOUNDED_POINTS = 256  # runs of fewer points (the last rays still marching) ...
 MAX_FIRST_ACTIVE = 0.6  # ... and runs with more of the first layer's units active somewhere: they are spread out,
-# and on both trained DeepSDFs measured the bound proved under 13% of the later layers' units inactive there,
-# against 30-48% in compact runs (bench/HISTORY.md)
+# and the bound proves few of the later layers' units inactive there (bench/HISTORY.md)
 
 
 class GroupedDecoder(nn.Module):

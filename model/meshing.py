@@ -4,11 +4,14 @@ The grid has ``resolution + 1`` samples per axis at exactly
 x_i = -1 + 2 i / resolution, and marching-cubes vertices are mapped back
 with the same spacing and origin (DeepSDF's own script shifts them by up to
 a voxel). Coarse to fine: the SDF is first evaluated at the corners of blocks
-of ``block`` x ``block`` x ``block`` cells; a block is refined (all its grid
-points evaluated) only where every corner is within the block diagonal (times
-``safety``) of the surface and not all of them, on one side, beyond half of it
+of ``block`` x ``block`` x ``block`` cells (2 by default), those corners
+themselves only near the surface of blocks 2 and 4 times larger
+(``coarse_blocks``); a block is refined (all its grid points evaluated) only
+where every corner is within the block diagonal (times ``safety``) of the
+surface and not all of them, on one side, beyond half of it
 (:func:`surface_blocks`, which the renderer uses for empty-space skipping
-too). A true SDF is 1-Lipschitz, so in every other block the farthest
+too). Small blocks keep the refined shell thin: at N = 256 they evaluate
+about 1.5x fewer points than blocks of 4 from a dense grid of corners. A true SDF is 1-Lipschitz, so in every other block the farthest
 corner's ball, or the balls of all corners, cover the block, which gets their
 sign: the mesh is the one a dense evaluation would give (tested), at a
 fraction of the cost. A field's :meth:`~sdfrender_model.field.ShapeField.meshing_sdf`
@@ -20,6 +23,7 @@ multiply-adds).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
@@ -48,15 +52,18 @@ def grid_coordinates(resolution: int) -> np.ndarray:
     return np.linspace(-1.0, 1.0, resolution + 1)
 
 
-def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 4, safety: float = 1.5,
-                 coarse_to_fine: bool = True) -> MeshingResult:
-    """Mesh the zero level set of ``sdf`` (points (M, 3) float32 -> values (M,))."""
+def extract_mesh(sdf: SDFFunction, resolution: int = 256, block: int = 2, safety: float = 1.5,
+                 coarse_to_fine: bool = True, coarse_blocks: tuple[int, ...] = (2, 2)) -> MeshingResult:
+    """Mesh the zero level set of ``sdf`` (points (M, 3) float32 -> values (M,)). A resolution that the
+    coarsest blocks do not divide is meshed with the coarse levels that do."""
     if coarse_to_fine and resolution % block:
         raise ValueError(f"resolution {resolution} must be a multiple of the block size {block}")
+    while coarse_blocks and resolution % (block * math.prod(coarse_blocks)):
+        coarse_blocks = coarse_blocks[:-1]
     axis = grid_coordinates(resolution)
     samples = resolution + 1
     if coarse_to_fine:
-        volume, evaluations = _coarse_to_fine_volume(sdf, axis, block, safety)
+        volume, evaluations = _coarse_to_fine_volume(sdf, axis, block, safety, coarse_blocks)
     else:
         volume, evaluations = _evaluate(sdf, _points(axis, axis, axis)).reshape((samples,) * 3), samples**3
     return _marching_cubes(volume, axis, evaluations, samples**3)

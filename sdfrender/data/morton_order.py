@@ -21,7 +21,7 @@ def _spread_bits(values: np.ndarray) -> np.ndarray:
     return bits
 
 
-_SPREAD_CELL = _spread_bits(np.arange(1 << MORTON_BITS))  # a lookup table: 2.2x faster than spreading every point
+_SPREAD_CELL = _spread_bits(np.arange(1 << MORTON_BITS))  # a lookup table: faster than spreading every point
 
 
 def morton_code(points: np.ndarray) -> np.ndarray:

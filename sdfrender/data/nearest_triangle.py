@@ -7,10 +7,9 @@ the box is within the point's upper bound on its distance, and at the leaves
 the distance to every kept triangle is computed in float64 (the closest
 point by Ericson's regions) and the least one taken per point; a pair is
 first dropped when the distance to the triangle's plane alone exceeds the
-bound (61% of the leaf pairs next to CAD slivers, whose boxes are loose;
-1.08x median over 71 shared part soups, the same distances). Above the
-last three levels, packets of 16 consecutive points descend instead of
-single points (1.1x).
+bound (most leaf pairs next to CAD slivers, whose boxes are loose). Above
+the last three levels, packets of 16 consecutive points descend instead of
+single points, which shares the upper levels' work.
 
 The bounds make the traversal cheap, and they come from neighbours. In
 Morton order nearby points are next to each other, so every 16th point is
@@ -19,8 +18,7 @@ points that visit every leaf); each point is then bounded by its distance to
 the nearest triangles of the two solved points around it, which is its exact
 distance for most points. libigl's depth-first search, which starts
 without a bound, opens many more boxes next to the long, overlapping slivers
-of CAD meshes: on 250k prepare samples it took 2.34-2.61x as long on four
-such shared meshes, 1.62-1.94x on three others.
+of CAD meshes (bench/HISTORY.md compares the two).
 """
 
 from __future__ import annotations
@@ -29,7 +27,7 @@ import numpy as np
 
 from sdfrender.data.morton_order import morton_code_in_box
 
-TRIANGLES_PER_LEAF = 2  # 1.1-1.3x faster than 4, 1.4-1.65x than 8
+TRIANGLES_PER_LEAF = 2  # faster than 4 or 8: fewer distances per kept leaf
 POINTS_PER_PACKET = 16  # the upper levels are descended by packets of consecutive points
 POINT_LEVELS = 3  # ... down to 3 levels above the leaves, then point by point
 SOLVED_STRIDE = 16  # each level solves every 16th point of the next one first

@@ -74,11 +74,9 @@ def unsigned_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
 def _ordered_distance(mesh: TriangleMesh, points: np.ndarray) -> np.ndarray:
     """Distances of points in Morton order, where neighbours in the order bound each other's distance.
 
-    Up to ``WAVEFRONT_MAX_FACES`` triangles from :mod:`sdfrender.data.nearest_triangle`
-    (1.2-2.6x faster than libigl on the shared meshes of up to 18k faces);
-    on larger meshes from libigl's tree, as fast at 52k faces and 1.09-1.16x
-    faster at 69k-97k (alternating runs: many small triangles lie within the
-    neighbours' bounds)."""
+    Up to ``WAVEFRONT_MAX_FACES`` triangles from :mod:`sdfrender.data.nearest_triangle`,
+    the faster there; on larger meshes from libigl's tree, where many small
+    triangles lie within the neighbours' bounds (bench/HISTORY.md)."""
     if len(mesh.faces) <= WAVEFRONT_MAX_FACES:
         return nearest_triangle_distance(mesh.vertices[mesh.faces], points)
     import igl
@@ -220,7 +218,7 @@ def _split_winding_number(mesh: TriangleMesh, exact: np.ndarray, points: np.ndar
 def _spatial_order(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The order that sorts points by Morton code, the points in that order (float64), and their codes."""
     code = morton_code(points)
-    order = np.argsort(code)  # 5x faster than a stable sort; the order within a finest cell changes no sign
+    order = np.argsort(code)  # not stable, which is faster; the order within a finest cell changes no sign
     return order, np.ascontiguousarray(points[order], dtype=np.float64), code[order]
 
 

@@ -5,9 +5,9 @@ so plain sphere tracing crosses empty space in steps of at most 0.1, and
 most of a frame's evaluations go to rays that never come near the shape.
 Once per shape, :func:`sdfrender_model.meshing.surface_blocks` classifies 128^3 blocks
 of [-1, 1]^3 from the SDF at their corners, found coarse to fine (corners of
-32^3 blocks first, then of 64^3 and 128^3 blocks only near the surface; the
-same blocks as from 64^3 first, from 2.1-2.3x fewer evaluations on trained
-airplanes), with values beyond the training clamp counted as the clamp.
+32^3 blocks first, then of 64^3 and 128^3 blocks only near the surface: the
+same blocks as from 64^3 first, from fewer evaluations), with values beyond
+the training clamp counted as the clamp.
 For every empty block the chessboard distance k (in blocks) to the nearest
 block that may hold surface is stored; a point in that block can move
 ``(k - 1) * block_size`` in any direction, or to the block's exit along the

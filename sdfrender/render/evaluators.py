@@ -18,10 +18,9 @@ hits and computes normals with ``precise=True``.
   the surface (``march_error``), which widens the tracer's precise band if need be.
 
 ``auto`` (:func:`resolve_evaluator`) stands for torch-bf16 where the CPU
-has AMX and for torch elsewhere: with AVX-512 BF16 alone a bf16 matmul is
-only about 2x fp32, and bf16 marching, which evaluates the values near the
-surface again in fp32, gained 1.01-1.07x on the paper-size model and lost
-4-26% on the shipped one (bench/HISTORY.md, Rendering).
+has AMX and for torch elsewhere: without AMX a bf16 matmul gains too little
+to pay for evaluating the values near the surface again in fp32
+(bench/HISTORY.md, Rendering).
 """
 
 from __future__ import annotations
@@ -78,7 +77,7 @@ class TorchEvaluator(SDFEvaluator):
     chunks of 4096 points (larger activations cost page faults here)."""
 
     # torch does the work; between its calls Dr.Jit runs small kernels, and a second Dr.Jit
-    # worker only takes a core from torch's threads (frames 1.2-1.5x slower with two, measured)
+    # worker only takes a core from torch's threads
     drjit_threads = 1
 
     def __init__(self, field, march_precision: str = "fp32", chunk: int = 4096, portable: bool = False):

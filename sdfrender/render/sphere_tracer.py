@@ -92,8 +92,7 @@ class TraceSettings:
         """These settings with a minimum step of at most half a pixel's ``footprint`` at the shape (a rig's
         :meth:`~sdfrender.render.rigs.Rig.pixel_footprint`), the secant cap and step limit scaled with it: finer
         renders cross only thinner features unseen. The shipped rigs (8.5e-3 at 256^2) keep 4e-3 up to
-        256^2; at 512^2 a frame of the paper-size airplane missed 2-3 of a careful trace's 31-37k hit
-        pixels instead of 18-20, for 1.22x the evaluations (bench/HISTORY.md)."""
+        256^2; finer renders take proportionally smaller steps (bench/HISTORY.md has the trade-off)."""
         min_step = min(self.min_step, footprint / 2)
         finer = self.min_step / min_step
         return replace(self, min_step=min_step, max_secant_step=self.max_secant_step / finer,

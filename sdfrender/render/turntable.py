@@ -52,9 +52,8 @@ class RenderError(ValueError):
 DEFAULT_EVALUATOR = "auto"  # torch-bf16 where the CPU has AMX, else torch: the faster in bench/render.py
 # frames traced in one wavefront (ShapeRenderer.views), fewer where they would be more than the tracer's
 # wavefront_rays (TraceSettings): the last rays of every frame share the network's calls, and the more points a call
-# holds, the more compact its runs and the fewer units each multiplies (sdfrender_model.grouped_inference). The
-# same images; a 24-frame paper-size turntable traced whole took 0.46 of the dense multiply-adds against
-# 0.51 in groups of 4, and frames were 1.03-1.24x faster (the shipped model's 1.02-1.33x; bench/HISTORY.md)
+# holds, the more compact its runs and the fewer units each multiplies (sdfrender_model.grouped_inference).
+# The images do not depend on it; bench/HISTORY.md has what tracing a turntable whole saves
 FRAMES_PER_TRACE = 24
 
 
