@@ -10,7 +10,7 @@ Steps, all into OUT (default ``out/demo``), each resumable:
 4. ``reconstruct --input learned``: the meshes of the model's own codes;
 5. ``evaluate``: mesh metrics, renders over the ``evaluation`` rig (the
    turntables: GT, neural and error maps) and image metrics, in
-   ``OUT/experiment/eval/``.
+   ``OUT/experiment/eval/train/learned/``.
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ def run_demo(out: Path, retrain: bool = False, progress: bool = True) -> dict:
             install_shipped(experiment)
         record_dataset(experiment, data, "train")
         reconstruct(experiment, "train", None, "learned", 256, None, progress=progress)
-        return evaluate(experiment, "train", images=True, evaluator=resolve_evaluator(DEFAULT_EVALUATOR), progress=progress)
+        return evaluate(experiment, "train", images=True, evaluator=resolve_evaluator(DEFAULT_EVALUATOR), progress=progress,
+                        input="learned")
 
 
 def _retrain(experiment: Path, data: Path, progress: bool) -> None:

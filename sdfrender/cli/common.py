@@ -29,9 +29,12 @@ def evaluator_option() -> dict:
 
 def report_reconstruction(experiment: Path, split: str, manifest: dict) -> int:
     """Print what a reconstruction of ``split`` did; return its exit status."""
+    from sdfrender.experiment.layout import ReconstructionLayout
+
     failed = [record["error"] for record in manifest["shapes"].values() if record["status"] != "ok"]
-    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {split!r}, {len(failed)} failed; "
-          f"in {experiment / 'reconstructions' / split}")
+    source = manifest["settings"]["input"]
+    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {split!r} from {source}, {len(failed)} failed; "
+          f"in {ReconstructionLayout(Path(experiment), split, source).root}")
     for error in failed:
         print(f"  failed: {error}", file=sys.stderr)
     return EXIT_FAILURES if failed else EXIT_OK

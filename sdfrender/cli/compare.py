@@ -7,18 +7,21 @@ from pathlib import Path
 
 from sdfrender.cli.common import EXIT_OK
 from sdfrender.data.splits import split_name_argument
+from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS
 
 
 def add_parser(commands) -> None:
     comparer = commands.add_parser(
         "compare", help="the ablation table (the AttentionSDF paper's Table 2) of evaluated experiments",
-        description="One row per experiment, named by its spec's variant and ordered as in the paper's Table 2; "
-        "chamfer mean and median, the other mesh metrics and the image metrics from each EXP/eval/metrics.json of "
-        "the split. Writes compare.md, compare.csv, compare.html (with bar plots) and chamfer.svg into --out.",
+        description="One row per experiment and input (what its codes were fitted to), named by its spec's variant "
+        "and ordered as in the paper's Table 2; chamfer mean and median, the other mesh metrics and the image metrics "
+        "from each EXP/eval/<split>/<input>/metrics.json of the split. Writes compare.md, compare.csv, compare.html (with bar plots) and chamfer.svg into --out.",
     )
     comparer.add_argument("experiments", type=Path, nargs="+", help="evaluated experiment folders")
     comparer.add_argument("--split", default="test", type=split_name_argument,
                           help="the split all of them were evaluated on (default: test)")
+    comparer.add_argument("--input", choices=RECONSTRUCTION_INPUTS,
+                          help="only the evaluations of this input (default: every input evaluated)")
     comparer.add_argument("--out", type=Path, default=Path("compare"), help="output folder (default: compare)")
     comparer.set_defaults(run=run)
 
@@ -26,7 +29,7 @@ def add_parser(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from sdfrender.eval.compare import compare
 
-    compare(args.experiments, args.split, args.out)
+    compare(args.experiments, args.split, args.out, args.input)
     print((args.out / "compare.md").read_text(), end="")
     print(f"table and plots in {args.out}: compare.md, compare.csv, compare.html, chamfer.svg")
     return EXIT_OK

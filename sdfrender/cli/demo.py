@@ -29,11 +29,11 @@ def run(args: argparse.Namespace) -> int:
 
     use_backend("auto")
     report = run_demo(args.out, retrain=args.retrain, progress=not args.quiet)
-    eval_folder = ExperimentLayout(args.out / "experiment").eval
+    evaluation = ExperimentLayout(args.out / "experiment").evaluation(report["split"], report["input"])
     print(f"demo: {report['shapes_ok']} shapes of the {'retrained' if args.retrain else 'shipped'} default model evaluated; "
-          f"metrics in {eval_folder / 'metrics.json'}, turntables in {eval_folder / 'renders'}/<class>/<id>/turntable.gif")
+          f"metrics in {evaluation.metrics}, turntables in {evaluation.root / 'renders'}/<class>/<id>/turntable.gif")
     for name, values in report["summary"].items():
         if values["mean"] is not None:
             print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
-    print(f"open the report: {eval_folder / 'report.html'}")
+    print(f"open the report: {evaluation.report}")
     return EXIT_OK

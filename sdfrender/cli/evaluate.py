@@ -8,21 +8,26 @@ from pathlib import Path
 
 from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, report_reconstruction
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.layout import ExperimentLayout
+from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS, ExperimentLayout
 from sdfrender.render.turntable import DEFAULT_EVALUATOR
 
 
 def add_parser(commands) -> None:
     evaluator = commands.add_parser(
-        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/metrics.json, metrics.csv, report.html",
+        "evaluate", help="mesh and image metrics of a split's reconstructions: EXP/eval/<split>/<input>/metrics.json, "
+        "metrics.csv, report.html",
         description="Mesh metrics of each reconstruction against the dataset's surface samples, and image metrics of "
         "its sphere-traced SDF against Mitsuba renders of the GT mesh over the 'evaluation' rig (renders kept in "
-        "EXP/eval/renders/ and reused by later runs), written to EXP/eval/metrics.json, metrics.csv and report.html. "
+        "EXP/eval/<split>/<input>/renders/ and reused by later runs), written to metrics.json, metrics.csv and report.html "
+        "there. "
         "Runs 'reconstruct' with its defaults first when the split has no reconstructions. Conventions: docs/metrics.md.",
     )
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", type=split_name_argument,
                            help="split of the dataset whose reconstructions to evaluate (default: test)")
+    evaluator.add_argument("--input", choices=RECONSTRUCTION_INPUTS,
+                           help="the reconstructions to score, by what their codes were fitted to (default: the only "
+                           "input the split has reconstructions from)")
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
     evaluator.add_argument("--evaluator", **evaluator_option(), default=DEFAULT_EVALUATOR,
@@ -34,7 +39,7 @@ def add_parser(commands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sdfrender.eval.evaluate import evaluate
-    from sdfrender.experiment.layout import ReconstructionLayout
+    from sdfrender.experiment.layout import reconstructed_inputs
     from sdfrender.experiment.reconstruct import reconstruct
     from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
@@ -46,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     load_rig(args.rig)  # a bad rig is refused before any work
     if not args.no_images:
         use_backend("auto")
-    if not ReconstructionLayout(args.experiment, args.split).manifest.is_file():
+    if not reconstructed_inputs(args.experiment, args.split) and args.input in (None, "sdf"):
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
               "defaults first", file=sys.stderr)
         fit = FitSpec(precision=default_precision())
@@ -54,10 +59,10 @@ def run(args: argparse.Namespace) -> int:
                                progress=not args.quiet)
         report_reconstruction(args.experiment, args.split, manifest)
     report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
-                      rig=args.rig, progress=not args.quiet)
-    eval_folder = ExperimentLayout(args.experiment).eval
-    print(f"{report['shapes_ok']} shapes scored, {report['shapes_failed']} failed; {eval_folder / 'metrics.json'}, "
-          f"report: {eval_folder / 'report.html'}")
+                      rig=args.rig, progress=not args.quiet, input=args.input)
+    out = ExperimentLayout(args.experiment).evaluation(args.split, report["input"])
+    print(f"{report['shapes_ok']} shapes of split {args.split!r} from {report['input']} scored, {report['shapes_failed']} "
+          f"failed; {out.metrics}, report: {out.report}")
     for name, values in report["summary"].items():
         if values["mean"] is not None:
             print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")

@@ -24,7 +24,7 @@ def add_parser(commands) -> None:
         "ModelParameters/, LatentCodes/, the split files, Reconstructions/<epoch>/) and writes an sdfrender "
         "experiment that every command accepts: spec.json, checkpoints/latest.pt (no optimizer state), import.json "
         "(source and what the import changed), and the peer's reconstructions of the checkpoint's epoch as "
-        "reconstructions/<split>/. Checkpoints load with torch.load(weights_only=True). See docs/commands.md, "
+        "reconstructions/<split>/imported/. Checkpoints load with torch.load(weights_only=True). See docs/commands.md, "
         "'sdfrender import'.",
     )
     importer.add_argument("source", type=Path, help="the peer's experiment folder (holding specs.json)")

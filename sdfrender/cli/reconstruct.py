@@ -7,7 +7,7 @@ from pathlib import Path
 
 from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.view_fitting import ViewFitSpec
+from sdfrender.experiment.view_fitting import ViewFitSpec, schedule_levels
 from sdfrender.utils.option_types import checked_text, integer, number
 from sdfrender_model.fitting import FitSpec
 
@@ -18,7 +18,8 @@ def add_parser(commands) -> None:
         "reconstruct",
         help="fit codes to a split's shapes with the network frozen, and mesh them",
         description="Test-time optimization (DeepSDF's recipe) of every shape of a split, then coarse-to-fine "
-        "marching cubes. Resumable; outputs in EXP/reconstructions/<split>/.",
+        "marching cubes. Resumable; outputs in EXP/reconstructions/<split>/<input>/, so reconstructions of a "
+        "split from different inputs sit side by side.",
     )
     fitter.add_argument("experiment", type=Path, help="experiment folder made by train")
     fitter.add_argument("--split", default="test", type=split_name_argument,
@@ -48,26 +49,15 @@ def add_parser(commands) -> None:
                         help="of the fit, and of meshing away from the surface (values near it are fp32); "
                              "auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
     fitter.add_argument("--resolution", type=integer(minimum=8, maximum=2048, multiple_of=4), default=RECONSTRUCT_RESOLUTION,
-                        help="marching-cubes cells per axis: a multiple of 4 in [8, 2048] (coarse-to-fine meshing works in "
-                        f"blocks of 4) (default: {RECONSTRUCT_RESOLUTION})")
+                        help="marching-cubes cells per axis: a multiple of 4 in [8, 2048] (coarse-to-fine meshing refines "
+                        f"blocks of 2 cells found in blocks of 4 and 8) (default: {RECONSTRUCT_RESOLUTION})")
     fitter.add_argument("--original-frame", action="store_true", help="also write meshes in each input mesh's frame")
     fitter.add_argument("--quiet", action="store_true", help="no progress bar")
     fitter.set_defaults(run=run)
 
 
-def _schedule_levels(text: str) -> list[tuple[int, int]] | None:
-    """The (image size, iterations) levels of a ``size:iterations,...`` schedule, or None where it is none."""
-    try:
-        levels = [tuple(int(number) for number in level.split(":")) for level in text.split(",")]
-    except ValueError:
-        return None
-    if not levels or any(len(level) != 2 or not 8 <= level[0] <= 1024 or level[1] < 1 for level in levels):
-        return None
-    return levels
-
-
 def _schedule_problem(text) -> str | None:
-    if _schedule_levels(text) is None:
+    if schedule_levels(text) is None:
         return "size:iterations pairs separated by commas, each size in [8, 1024] and at least 1 iteration, e.g. 32:100,64:60"
     return None
 
@@ -83,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
         load_rig(args.rig)  # a bad rig is refused before any shape is fitted
         use_backend("auto")  # the views are traced and rendered in Dr.Jit and Mitsuba
-        levels = _schedule_levels(args.schedule)
+        levels = schedule_levels(args.schedule)
         fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                           rig=args.rig, views=args.views or 0)
     else:

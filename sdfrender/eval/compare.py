@@ -1,10 +1,11 @@
 """``sdfrender compare EXP...``: the ablation table of the AttentionSDF paper (its Table 2) over evaluated experiments.
 
-One row per experiment, named by its spec's variant (DeepSDF, each attention
-form, attention + PE, local + attention + PE, the one-token baseline) and
-ordered as in the paper; columns: chamfer_deepsdf mean and median, the other
-mesh metrics' means and the image metrics' means, from each experiment's
-``EXP/eval/metrics.json`` of the same split. Writes ``compare.md``,
+One row per experiment and input (what its codes were fitted to: sdf, views,
+...), named by its spec's variant (DeepSDF, each attention form, attention +
+PE, local + attention + PE, the one-token baseline) and ordered as in the
+paper; columns: chamfer_deepsdf mean and median, the other mesh metrics'
+means and the image metrics' means, from each experiment's
+``EXP/eval/<split>/<input>/metrics.json`` of the same split. Writes ``compare.md``,
 ``compare.csv``, ``compare.html`` (table and bar plots) and ``chamfer.svg``
 into OUT, each atomically. The best value of each column is marked.
 Experiments are compared only when they were evaluated on the same dataset
@@ -23,7 +24,7 @@ from pathlib import Path
 
 from sdfrender.eval.metric_info import METRICS
 from sdfrender.eval.svg_plots import bar_chart
-from sdfrender.experiment.layout import ExperimentLayout
+from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS, ExperimentLayout
 from sdfrender.utils.atomic_io import atomic_open
 
 ATTENTION_NAMES = {"self": "self-attention", "cross_coords": "cross-attention, coordinates as query",
@@ -48,6 +49,7 @@ class CompareError(ValueError):
 class Row:
     variant: str
     experiment: Path
+    input: str  # what the codes were fitted to (reconstruct --input)
     shapes_ok: int
     shapes_failed: int
     epochs: int
@@ -71,31 +73,35 @@ def variant_name(network) -> str:
 
 def _order(row: Row) -> tuple:
     base = next((index for index, name in enumerate(ROW_ORDER) if row.variant == name), len(ROW_ORDER))
-    return (row.variant.count("+"), base, row.variant, str(row.experiment))
+    return (row.variant.count("+"), base, row.variant, str(row.experiment), RECONSTRUCTION_INPUTS.index(row.input))
 
 
-def read_row(experiment: Path, split: str) -> Row:
+def read_rows(experiment: Path, split: str, input: str | None = None) -> list[Row]:
+    """A row per input that ``split`` of ``experiment`` was evaluated from (only ``input``, where given)."""
     from sdfrender_model.checkpoint import spec_path
     from sdfrender_model.network import SDFNetwork
     from sdfrender_model.spec import load_spec
 
     experiment = Path(experiment)
-    metrics_file = ExperimentLayout(experiment).metrics
-    if not metrics_file.is_file():
-        raise CompareError(f"{experiment}: not evaluated; run 'sdfrender evaluate {experiment} --split {split}' first")
-    try:
-        metrics = json.loads(metrics_file.read_text())
-        metrics["summary"].items()
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        raise CompareError(f"{metrics_file}: unreadable; run 'sdfrender evaluate {experiment} --split {split}' again") from None
-    if metrics.get("split") != split:
-        raise CompareError(f"{metrics_file}: evaluates split {metrics.get('split')!r}, not {split!r}; "
-                           f"run 'sdfrender evaluate {experiment} --split {split}'")
+    evaluations = [layout for layout in ExperimentLayout(experiment).evaluations(split) if input in (None, layout.input)]
+    if not evaluations:
+        inputs = f" --input {input}" if input else ""
+        raise CompareError(f"{experiment}: split {split!r} not evaluated{f' from input {input!r}' if input else ''}; "
+                           f"run 'sdfrender evaluate {experiment} --split {split}{inputs}' first")
     spec = load_spec(spec_path(experiment))
     parameters = sum(parameter.numel() for parameter in SDFNetwork(spec.network).parameters())
-    values = {(name, statistic): metrics["summary"].get(name, {}).get(statistic) for name, statistic in COLUMNS}
-    return Row(variant_name(spec.network), experiment, metrics["shapes_ok"], metrics["shapes_failed"],
-               spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig"))
+    rows = []
+    for evaluation in evaluations:
+        try:
+            metrics = json.loads(evaluation.metrics.read_text())
+            metrics["summary"].items()
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            raise CompareError(f"{evaluation.metrics}: unreadable; run 'sdfrender evaluate {experiment} --split {split} "
+                               f"--input {evaluation.input}' again") from None
+        values = {(name, statistic): metrics["summary"].get(name, {}).get(statistic) for name, statistic in COLUMNS}
+        rows.append(Row(variant_name(spec.network), experiment, evaluation.input, metrics["shapes_ok"], metrics["shapes_failed"],
+                        spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig")))
+    return rows
 
 
 def _trained_on(experiment: Path) -> str | None:
@@ -118,8 +124,8 @@ def _check_comparable(rows: list[Row]) -> None:
                                f"dataset, evaluated over one rig")
 
 
-def compare(experiments: list[Path], split: str, out: Path) -> list[Row]:
-    rows = sorted((read_row(experiment, split) for experiment in experiments), key=_order)
+def compare(experiments: list[Path], split: str, out: Path, input: str | None = None) -> list[Row]:
+    rows = sorted((row for experiment in experiments for row in read_rows(experiment, split, input)), key=_order)
     _check_comparable(rows)
     out = Path(out)
     best = _best(rows)
@@ -153,10 +159,10 @@ def _cell(row: Row, column: tuple[str, str], best: dict, bold: tuple[str, str]) 
 
 
 def _markdown(rows: list[Row], best: dict, split: str) -> str:
-    header = ["variant", "experiment", "shapes", *(_header(column) for column in COLUMNS)]
+    header = ["variant", "experiment", "input", "shapes", *(_header(column) for column in COLUMNS)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
-        cells = [row.variant, f"`{row.experiment.name}`", f"{row.shapes_ok}" + (f" (+{row.shapes_failed} failed)" if row.shapes_failed else ""),
+        cells = [row.variant, f"`{row.experiment.name}`", row.input, f"{row.shapes_ok}" + (f" (+{row.shapes_failed} failed)" if row.shapes_failed else ""),
                  *(_cell(row, column, best, ("**", "**")) for column in COLUMNS)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + f"\n\nSplit `{split}`; best value per column in bold. {_conventions_note()}\n"
@@ -171,30 +177,35 @@ def _conventions_note() -> str:
 def _csv(rows: list[Row]) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["variant", "experiment", "shapes_ok", "shapes_failed", "epochs", "parameters",
+    writer.writerow(["variant", "experiment", "input", "shapes_ok", "shapes_failed", "epochs", "parameters",
                      *(f"{name}_{statistic}" for name, statistic in COLUMNS)])
     for row in rows:
-        writer.writerow([row.variant, str(row.experiment), row.shapes_ok, row.shapes_failed, row.epochs, row.parameters,
+        writer.writerow([row.variant, str(row.experiment), row.input, row.shapes_ok, row.shapes_failed, row.epochs, row.parameters,
                          *("" if row.values[column] is None else row.values[column] for column in COLUMNS)])
     return buffer.getvalue()
 
 
 def _chamfer_chart(rows: list[Row]) -> str:
-    return bar_chart([row.experiment.name for row in rows],
+    return bar_chart([_label(row) for row in rows],
                      {statistic: [row.values[("chamfer_deepsdf", statistic)] for row in rows] for statistic in ("mean", "median")},
                      "chamfer_deepsdf (x1000) \u2193", "x1000")
+
+
+def _label(row: Row) -> str:
+    return f"{row.experiment.name} ({row.input})"
 
 
 def _html(rows: list[Row], best: dict, split: str) -> str:
     header = "".join(f"<th>{escape(_header(column))}</th>" for column in COLUMNS)
     body = "".join(
         f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
+        f"<td class=\"text\">{escape(row.input)}</td>"
         f"<td>{row.shapes_ok}{f' (+{row.shapes_failed} failed)' if row.shapes_failed else ''}</td><td>{row.epochs}</td>"
         f"<td>{row.parameters:,}</td>"
         + "".join(f"<td>{_cell(row, column, best, ('<b>', '</b>'))}</td>" for column in COLUMNS) + "</tr>"
         for row in rows)
     image_charts = "".join(
-        bar_chart([row.experiment.name for row in rows], {"mean": [row.values[(name, "mean")] for row in rows]},
+        bar_chart([_label(row) for row in rows], {"mean": [row.values[(name, "mean")] for row in rows]},
                   f"{name} {METRICS[name].arrow}", METRICS[name].axis_label)
         for name in ("fscore@0.01", "silhouette_iou", "depth_abs_mean", "normal_angle_mean_deg"))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>sdfrender compare</title><style>"
@@ -202,6 +213,6 @@ def _html(rows: list[Row], best: dict, split: str) -> str:
             "th,td{border-bottom:1px solid #ddd;padding:4px 8px;text-align:right}th{background:#f3f3f3}"
             ".text{text-align:left}.plots{display:flex;flex-wrap:wrap;gap:12px}</style></head><body>"
             f"<h1>Ablation (split {escape(split)})</h1><table><tr><th class=\"text\">variant</th>"
-            f"<th class=\"text\">experiment</th><th>shapes</th><th>epochs</th><th>network parameters</th>{header}</tr>"
+            f"<th class=\"text\">experiment</th><th class=\"text\">input</th><th>shapes</th><th>epochs</th><th>network parameters</th>{header}</tr>"
             f"{body}</table><p>Best per column in bold. {escape(_conventions_note())}</p>"
             f"<div class=\"plots\">{_chamfer_chart(rows)}{image_charts}</div></body></html>\n")

@@ -5,10 +5,11 @@ dataset's surface samples (:mod:`sdfrender.eval.mesh_metrics`). Image metrics
 compare the sphere-traced reconstructed SDF with Mitsuba's render of the
 dataset's GT mesh over the fixed views of the ``evaluation`` rig
 (:mod:`sdfrender.render.image_metrics`); those renders are kept in
-``EXP/eval/renders/<class>/<id>/``. Writes ``EXP/eval/metrics.json``
+``EXP/eval/<split>/<input>/renders/<class>/<id>/``. Writes, per split and
+input (what the codes were fitted to), ``EXP/eval/<split>/<input>/metrics.json``
 (conventions, summary mean and median per metric over the reconstructed
-shapes, counts, and one entry per shape, failures included) and
-``EXP/eval/metrics.csv`` (one row per shape) and ``EXP/eval/report.html``
+shapes, counts, and one entry per shape, failures included),
+``metrics.csv`` (one row per shape) and ``report.html``
 (:mod:`sdfrender.eval.report`). A shape whose files are missing or unreadable
 fails alone, with its reason; the three outputs are all made before any is
 written, so a run that stops leaves the previous complete set.
@@ -26,7 +27,7 @@ import numpy as np
 from sdfrender.data.surface_samples import read_surface
 from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
 from sdfrender.eval.report import report_page
-from sdfrender.experiment.layout import ExperimentLayout, ReconstructError, ReconstructionLayout, experiment_dataset
+from sdfrender.experiment.layout import EvaluationLayout, ReconstructError, ReconstructionLayout, chosen_input, experiment_dataset
 from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.render.rigs import load_rig
 from sdfrender.utils.atomic_io import atomic_open, write_json
@@ -47,21 +48,26 @@ CONVENTIONS = {
 
 
 def evaluate(experiment: Path, split: str, data: Path | None = None, points: int = 30000, seed: int = 0,
-             images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True) -> dict:
-    layout = ReconstructionLayout(Path(experiment), split)
-    if not layout.manifest.is_file():
-        raise ReconstructError(f"{experiment}: no reconstructions of split {split!r}; run 'sdfrender reconstruct {experiment} --split {split}' first")
+             images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True,
+             input: str | None = None) -> dict:
+    """Score the reconstructions of ``split`` from ``input`` (None: the only input it has)."""
+    input = chosen_input(Path(experiment), split, input)
+    layout = ReconstructionLayout(Path(experiment), split, input)
     try:
-        reconstructions = json.loads(layout.manifest.read_text())["shapes"]
+        manifest = json.loads(layout.manifest.read_text())
+        reconstructions = manifest["shapes"]
         if not isinstance(reconstructions, dict):
             raise TypeError
     except (OSError, ValueError, KeyError, TypeError):
         raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
+    if images and input == "views" and rig == _fitting_rig(manifest):
+        raise ReconstructError(f"{layout.manifest}: the codes were fitted to rig {rig!r}; image metrics over the views "
+                               "a fit saw would flatter it: pass another --rig (default: evaluation)")
     dataset = experiment_dataset(experiment, data)
     if images:
         rig_used = load_rig(rig)  # a bad rig is refused before any work
-    out = ExperimentLayout(Path(experiment)).eval
-    with exclusive_folder(out, "evaluate"):
+    out = EvaluationLayout(Path(experiment), split, input)
+    with exclusive_folder(out.root, "evaluate"):
         shapes = {}
         for shape_id, record in sorted(reconstructions.items()):
             if not isinstance(record, dict) or record.get("status") != "ok":
@@ -77,21 +83,28 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
                 continue
             shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
         if images:
-            _add_image_metrics(layout, dataset, shapes, evaluator, rig_used, progress)
+            _add_image_metrics(layout, out, dataset, shapes, evaluator, rig_used, progress)
         scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
         names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
         summary = {name: _summary([entry[name] for entry in scored]) for name in names}
-        report = {"split": split, "conventions": CONVENTIONS, "shapes_ok": len(scored),
+        report = {"split": split, "input": input, "conventions": CONVENTIONS, "shapes_ok": len(scored),
                   "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
         if images:
             report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
         page = report_page(Path(experiment), report)  # made first: a failure here leaves the old outputs
-        write_json(out / "metrics.json", report)
-        with atomic_open(out / "metrics.csv", "w") as handle:
+        write_json(out.metrics, report)
+        with atomic_open(out.table, "w") as handle:
             handle.write(_csv(shapes))
-        with atomic_open(out / "report.html", "w") as handle:
+        with atomic_open(out.report, "w") as handle:
             handle.write(page)
     return report
+
+
+def _fitting_rig(manifest: dict) -> str | None:
+    """The rig a view fit's codes were fitted to, as its reconstruct.json records it."""
+    settings = manifest.get("settings")
+    fit = settings.get("fit") if isinstance(settings, dict) else None
+    return fit.get("rig") if isinstance(fit, dict) else None
 
 
 def _summary(values: list[float]) -> dict[str, float]:
@@ -99,7 +112,8 @@ def _summary(values: list[float]) -> dict[str, float]:
     return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
 
 
-def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, evaluator: str, rig, progress: bool) -> None:
+def _add_image_metrics(layout: ReconstructionLayout, out: EvaluationLayout, dataset, shapes: dict, evaluator: str, rig,
+                       progress: bool) -> None:
     """Render each reconstructed shape (its code of this split) and its GT mesh over the rig; add the image
     metrics, or fail the shape whose code or GT mesh is missing or unreadable. A shape's render is kept
     while its code, the network, the GT, rig and evaluator are the same
@@ -117,9 +131,8 @@ def _add_image_metrics(layout: ReconstructionLayout, dataset, shapes: dict, eval
         if missing:
             shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {missing[0]} is missing"}
             continue
-        out = ExperimentLayout(layout.experiment).eval_renders(shape_id)
         try:
-            report = render_turntable(rig, out, reconstructed_field(trained, code), gt_mesh, evaluator, label=shape_id,
+            report = render_turntable(rig, out.renders(shape_id), reconstructed_field(trained, code), gt_mesh, evaluator, label=shape_id,
                                       progress=progress)
         except ValueError as error:  # CheckpointError, RenderError: this shape alone fails
             shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}

@@ -24,7 +24,7 @@ from urllib.parse import quote
 
 from sdfrender.eval.metric_info import METRICS
 from sdfrender.eval.svg_plots import line_chart, strip_chart
-from sdfrender.experiment.layout import ExperimentLayout
+from sdfrender.experiment.layout import INPUT_DESCRIPTIONS, EvaluationLayout, ExperimentLayout
 from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
 from sdfrender.utils.atomic_io import atomic_open
 
@@ -65,8 +65,9 @@ window.addEventListener('load', function () {
 
 
 def write_report(experiment: Path, metrics: dict) -> Path:
-    """Write ``EXP/eval/report.html`` from ``metrics`` (evaluate's metrics.json document); return its path."""
-    out = ExperimentLayout(Path(experiment)).report
+    """Write ``EXP/eval/<split>/<input>/report.html`` from ``metrics`` (evaluate's metrics.json document);
+    return its path."""
+    out = evaluation_of(Path(experiment), metrics).report
     page = report_page(experiment, metrics)
     with atomic_open(out, "w") as handle:
         handle.write(page)
@@ -74,9 +75,9 @@ def write_report(experiment: Path, metrics: dict) -> Path:
 
 
 def report_page(experiment: Path, metrics: dict) -> str:
-    """The HTML of ``EXP/eval/report.html`` for ``metrics`` (evaluate's metrics.json document)."""
+    """The HTML of ``EXP/eval/<split>/<input>/report.html`` for ``metrics`` (evaluate's metrics.json document)."""
     experiment = Path(experiment)
-    out = ExperimentLayout(experiment).report
+    out = evaluation_of(experiment, metrics).report
     sections = [
         _header(experiment, metrics),
         _summary_table(metrics),
@@ -93,6 +94,11 @@ def report_page(experiment: Path, metrics: dict) -> str:
     return page
 
 
+def evaluation_of(experiment: Path, metrics: dict) -> EvaluationLayout:
+    """The folder of the evaluation that ``metrics`` (a metrics.json document) describes."""
+    return EvaluationLayout(experiment, metrics["split"], metrics.get("input", "sdf"))
+
+
 def _number(value) -> str:
     return "&ndash;" if value is None else f"{value:.4g}"
 
@@ -100,7 +106,8 @@ def _number(value) -> str:
 def _header(experiment: Path, metrics: dict) -> str:
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return (f"<h1>sdfrender evaluation: {escape(experiment.name)}</h1>"
-            f"<p class=\"note\">split <b>{escape(metrics['split'])}</b>: {metrics['shapes_ok']} shapes evaluated, "
+            f"<p class=\"note\">split <b>{escape(metrics['split'])}</b>, codes fitted to <b>{escape(metrics.get('input', 'sdf'))}</b>"
+            f" ({escape(INPUT_DESCRIPTIONS.get(metrics.get('input', 'sdf'), ''))}): {metrics['shapes_ok']} shapes evaluated, "
             f"{metrics['shapes_failed']} failed. Experiment folder <code>{escape(str(experiment))}</code>; written {stamp}. "
             "Numbers are in <code>metrics.json</code> and <code>metrics.csv</code> beside this page."
             + _image_provenance(metrics) + "</p>" + _import_notes(experiment))

@@ -7,9 +7,11 @@
     EXP/logs/train.jsonl, tensorboard/ training curves (sdfrender_model.checkpoint)
     EXP/dataset.json                   the dataset it was trained on: {"data": <folder>, "split": <name>}
     EXP/import.json                    where an imported experiment came from (sdfrender.experiment.peer_experiments)
-    EXP/reconstructions/<split>/       codes/, meshes/, meshes_original/, reconstruct.json
-    EXP/renders/<class>/<id>/<rig>/    sdfrender render
-    EXP/eval/                          metrics.json, metrics.csv, report.html, renders/<class>/<id>/
+    EXP/reconstructions/<split>/<input>/  codes/, meshes/, meshes_original/, reconstruct.json; <input> is
+                                          what the codes were fitted to (RECONSTRUCTION_INPUTS), so
+                                          reconstructions of one split from different inputs sit side by side
+    EXP/renders/<class>/<id>/<rig>/       sdfrender render
+    EXP/eval/<split>/<input>/             metrics.json, metrics.csv, report.html, renders/<class>/<id>/
     EXP/regress/                       references/<class>/<id>/, changes/<class>/<id>/
 
 Paths named by a shape id or split go through :func:`~sdfrender.data.shape_ids.shape_path`
@@ -28,22 +30,42 @@ from sdfrender.data.splits import check_split_name
 from sdfrender.utils.atomic_io import write_json
 
 DATASET_RECORD = "dataset.json"
+# what a split's codes were fitted to (reconstruct --input, or an import)
+INPUT_DESCRIPTIONS = {
+    "sdf": "the dataset's SDF samples",
+    "points": "the dataset's surface points and normals",
+    "views": "depth, normal and silhouette images",
+    "learned": "the codes learned in training, not fitted",
+    "imported": "codes fitted by the peer's own code, imported",
+}
+RECONSTRUCTION_INPUTS = tuple(INPUT_DESCRIPTIONS)
 
 
 class ReconstructError(RuntimeError):
     """A problem with the whole run, with a one-line message."""
 
 
+def check_input(input: str) -> str:
+    """``input`` where it is one of :data:`RECONSTRUCTION_INPUTS` (it names a folder)."""
+    if input not in RECONSTRUCTION_INPUTS:
+        raise ValueError(f"unknown reconstruction input {input!r}; one of {', '.join(RECONSTRUCTION_INPUTS)}")
+    return input
+
+
 @dataclass(frozen=True)
 class ReconstructionLayout:
     experiment: Path
     split: str
+    input: str
 
     SUBFOLDERS = ("codes", "meshes", "meshes_original")
 
+    def __post_init__(self):
+        check_input(self.input)
+
     @property
     def root(self) -> Path:
-        return self.experiment / "reconstructions" / check_split_name(self.split)
+        return self.experiment / "reconstructions" / check_split_name(self.split) / self.input
 
     @property
     def manifest(self) -> Path:
@@ -52,8 +74,70 @@ class ReconstructionLayout:
     def code(self, shape_id: str) -> Path:
         return shape_path(self.root / "codes", shape_id, ".pt")
 
+    @classmethod
+    def of_code(cls, experiment: Path, code: Path) -> "ReconstructionLayout":
+        """The reconstruction a code file (``reconstructions/<split>/<input>/codes/<class>/<id>.pt``) belongs to."""
+        return cls(Path(experiment), code.parents[3].name, code.parents[2].name)
+
     def mesh(self, shape_id: str, original_frame: bool = False) -> Path:
         return shape_path(self.root / ("meshes_original" if original_frame else "meshes"), shape_id, ".ply")
+
+
+def reconstructed_inputs(experiment: Path, split: str) -> list[str]:
+    """The inputs that ``split`` has reconstructions from (a ``reconstruct.json`` each)."""
+    split_folder = Path(experiment) / "reconstructions" / check_split_name(split)
+    if (split_folder / "reconstruct.json").is_file():
+        raise ReconstructError(f"{split_folder}: reconstructions in the layout without input folders; move its codes/, "
+                               f"meshes/, meshes_original/ and reconstruct.json into {split_folder}/<input>/ (the "
+                               "input its reconstruct.json names under settings)")
+    return [name for name in RECONSTRUCTION_INPUTS if ReconstructionLayout(Path(experiment), split, name).manifest.is_file()]
+
+
+def chosen_input(experiment: Path, split: str, input: str | None) -> str:
+    """``input``, or where it is None the only input that ``split`` has reconstructions from."""
+    present = reconstructed_inputs(experiment, split)
+    if input is not None:
+        if input not in present:
+            raise ReconstructError(f"{experiment}: no reconstructions of split {split!r} from input {input!r}"
+                                   + (f" (it has: {', '.join(present)})" if present else "")
+                                   + f"; run 'sdfrender reconstruct {experiment} --split {split} --input {input}' first")
+        return input
+    if len(present) != 1:
+        raise ReconstructError(f"{experiment}: split {split!r} has reconstructions from {', '.join(present)}; pass --input"
+                               if present else f"{experiment}: no reconstructions of split {split!r}; run "
+                               f"'sdfrender reconstruct {experiment} --split {split}' first")
+    return present[0]
+
+
+@dataclass(frozen=True)
+class EvaluationLayout:
+    """Where ``evaluate`` writes the metrics of one split's reconstructions from one input."""
+
+    experiment: Path
+    split: str
+    input: str
+
+    def __post_init__(self):
+        check_input(self.input)
+
+    @property
+    def root(self) -> Path:
+        return self.experiment / "eval" / check_split_name(self.split) / self.input
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.json"
+
+    @property
+    def table(self) -> Path:
+        return self.root / "metrics.csv"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report.html"
+
+    def renders(self, shape_id: str) -> Path:
+        return shape_path(self.root / "renders", shape_id)
 
 
 def record_dataset(experiment: Path, data: Path, split: str) -> None:
@@ -87,26 +171,18 @@ class ExperimentLayout:
     def import_record(self) -> Path:
         return self.root / "import.json"
 
-    def reconstructions(self, split: str) -> ReconstructionLayout:
-        return ReconstructionLayout(self.root, split)
+    def reconstructions(self, split: str, input: str) -> ReconstructionLayout:
+        return ReconstructionLayout(self.root, split, input)
+
+    def evaluation(self, split: str, input: str) -> EvaluationLayout:
+        return EvaluationLayout(self.root, split, input)
+
+    def evaluations(self, split: str) -> list[EvaluationLayout]:
+        """The evaluations of ``split`` that have a metrics.json, one per input."""
+        return [layout for layout in (self.evaluation(split, name) for name in RECONSTRUCTION_INPUTS) if layout.metrics.is_file()]
 
     def renders(self, shape_id: str, rig: str) -> Path:
         return shape_path(self.root / "renders", shape_id) / rig
-
-    @property
-    def eval(self) -> Path:
-        return self.root / "eval"
-
-    @property
-    def metrics(self) -> Path:
-        return self.eval / "metrics.json"
-
-    @property
-    def report(self) -> Path:
-        return self.eval / "report.html"
-
-    def eval_renders(self, shape_id: str) -> Path:
-        return shape_path(self.eval / "renders", shape_id)
 
     @property
     def regress(self) -> Path:

@@ -4,7 +4,7 @@ paper's code, in and out of sdfrender's experiment folders (formats: :mod:`sdfre
 An import writes an ordinary experiment that every command accepts: ``spec.json``, a checkpoint of the
 network and the training codes (no optimizer state, so it cannot be resumed), ``import.json`` (where it
 came from and what the import changed), ``dataset.json`` with ``--data``, and the peer's reconstructions
-of its checkpoint's epoch as ``reconstructions/<split>/`` (codes, meshes: the peer's, or marching cubes of
+of its checkpoint's epoch as ``reconstructions/<split>/imported/`` (codes, meshes: the peer's, or marching cubes of
 its code where it has none; a code whose SDF has no surface is recorded as a failed shape). Every file
 is read and checked before the first is written.
 """
@@ -80,7 +80,7 @@ def import_experiment(source: Path, out: Path, data: Path | None = None, checkpo
         save_checkpoint(out, spec, train_ids, epoch or 0, model, None, float("nan"))
         if data is not None:
             record_dataset(out, data, Path(specs["TrainSplit"]).stem)
-        record["failed"] = _write_reconstructions(layout.reconstructions(split), model, spec, reconstructed, record, resolution,
+        record["failed"] = _write_reconstructions(layout.reconstructions(split, "imported"), model, spec, reconstructed, record, resolution,
                                                   progress)
         write_json(layout.import_record, record)
     return record
@@ -102,7 +102,7 @@ def export_experiment(experiment: Path, out: Path) -> dict:
     reconstructed = {}
     for shape_id, code_file in reconstructed_ids(experiment).items():
         field = reconstructed_field((model, shape_ids, spec), code_file)
-        mesh = ReconstructionLayout(experiment, code_file.parents[2].name).mesh(shape_id)
+        mesh = ReconstructionLayout.of_code(experiment, code_file).mesh(shape_id)
         reconstructed[shape_id] = (field.model.codes.latent.weight.detach().reshape(1, 1, -1).clone(), mesh)
     with exclusive_folder(out, "export"):
         write_json(out / "specs.json", specs)

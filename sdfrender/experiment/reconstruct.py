@@ -1,6 +1,7 @@
 """``sdfrender reconstruct``: fit codes to the shapes of a split with the network frozen, and mesh them.
 
-Outputs, per split, in ``EXP/reconstructions/<split>/``:
+Outputs, per split and input, in ``EXP/reconstructions/<split>/<input>/`` (reconstructions of a split
+from different inputs sit side by side):
 ``codes/<class>/<id>.pt`` (the fitted codes' state and the fit's losses),
 ``meshes/<class>/<id>.ply`` (unit-sphere frame; ``--original-frame`` also
 writes ``meshes_original/`` in the mesh's input frame) and
@@ -22,7 +23,7 @@ import torch
 
 from sdfrender.data.dataset_layout import DatasetLayout
 from sdfrender.data.normalization import Normalization
-from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, experiment_dataset
+from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, experiment_dataset, reconstructed_inputs
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
 from sdfrender.utils.folder_lock import exclusive_folder
 
@@ -39,7 +40,8 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
     if source == "learned" and untrained:
         raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
                                f"was not trained on, e.g. {', '.join(untrained[:3])}")
-    layout = ReconstructionLayout(Path(experiment), split)
+    reconstructed_inputs(experiment, split)  # refuses a split folder of the layout without input folders
+    layout = ReconstructionLayout(Path(experiment), split, source)
     with exclusive_folder(layout.root, "reconstruct"):
         for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
             temporary.unlink()
@@ -61,7 +63,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
     precision = fit.precision if isinstance(fit, FitSpec) else default_precision()  # view fits and learned codes have none
-    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split}", unit="shape", disable=not progress, file=sys.stderr)
+    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split} ({source})", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
             continue

@@ -15,24 +15,25 @@ class ShapeNotFound(LookupError):
 class ExperimentShape:
     shape_id: str
     field: object            # sdfrender_model.field.ShapeField
-    source: str              # "train" or "reconstructions/<split>"
+    source: str              # "train" or "reconstructions/<split>/<input>"
     gt_mesh: object          # the normalized GT mesh, when at hand: the dataset's file, or (vertices, faces)
     gt_source: str | None    # where the GT mesh came from (for render.json)
 
 
 def reconstructed_ids(experiment: Path) -> dict[str, Path]:
-    """Every fitted code below EXP/reconstructions, by shape id."""
+    """Every fitted code below EXP/reconstructions, by shape id (the first split's and input's where
+    several hold the shape, in sorted order)."""
     from sdfrender.utils.atomic_io import is_temporary
 
     found = {}
-    for code in sorted(Path(experiment).glob("reconstructions/*/codes/*/*.pt")):
+    for code in sorted(Path(experiment).glob("reconstructions/*/*/codes/*/*.pt")):
         if not is_temporary(code):  # a write that was interrupted, not a shape
             found.setdefault(f"{code.parent.name}/{code.stem}", code)
     return found
 
 
 def reconstructed_field(trained, code: Path):
-    """The field of a fitted code file (``EXP/reconstructions/<split>/codes/...``) around the trained network."""
+    """The field of a fitted code file (``EXP/reconstructions/<split>/<input>/codes/...``) around the trained network."""
     from sdfrender_model.checkpoint import CheckpointError, load_tensors
     from sdfrender_model.field import ShapeField
     from sdfrender_model.network import AutoDecoder
@@ -48,7 +49,7 @@ def reconstructed_field(trained, code: Path):
 
 def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape:
     """The field of ``shape_id`` (``<class>/<id>``); ``trained`` = load_trained(experiment) if already loaded."""
-    from sdfrender.experiment.layout import ReconstructError, experiment_dataset
+    from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, experiment_dataset
     from sdfrender.experiment.shipped_default import SHIPPED_EXPERIMENT, shipped_gt_mesh
     from sdfrender_model.checkpoint import load_trained
     from sdfrender_model.field import ShapeField
@@ -60,7 +61,8 @@ def load_shape(experiment: Path, shape_id: str, trained=None) -> ExperimentShape
         field, source = ShapeField(model, shape_ids.index(shape_id)), "train"
     elif shape_id in reconstructed:
         field = reconstructed_field(trained, reconstructed[shape_id])
-        source = f"reconstructions/{reconstructed[shape_id].parents[2].name}"
+        layout = ReconstructionLayout.of_code(Path(experiment), reconstructed[shape_id])
+        source = f"reconstructions/{layout.split}/{layout.input}"
     else:
         known = sorted(set(shape_ids) | set(reconstructed))
         near = difflib.get_close_matches(shape_id, known, n=5, cutoff=0.5)

@@ -73,7 +73,7 @@ def ship(experiment: Path) -> None:
     from sdfrender.utils.atomic_io import write_json
 
     copy_slim_experiment(experiment, SHIPPED_EXPERIMENT)
-    metrics = json.loads(ExperimentLayout(Path(experiment)).metrics.read_text())
+    metrics = json.loads(ExperimentLayout(Path(experiment)).evaluation("train", "learned").metrics.read_text())
     reference = {shape_id: {name: value for name, value in entry.items() if isinstance(value, float)}
                  for shape_id, entry in metrics["shapes"].items() if entry["status"] == "ok"}
     write_json(SHIPPED_EXPERIMENT / "demo_metrics.json", reference)

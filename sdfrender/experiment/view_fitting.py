@@ -17,12 +17,14 @@ gradient has no derivative with respect to its code (sdfrender.render.differenti
 from __future__ import annotations
 
 import sys
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
 
-from sdfrender.render.differentiable import depth_loss, differentiable_view, normal_loss, silhouette_loss
+from sdfrender.render.differentiable import depth_loss, normal_loss, rays_as_tensors, silhouette_loss
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,7 @@ class ViewFitSpec:
     normal_weight: float = 5.0
     silhouette_weight: float = 1.0
     code_regularization: float = 1e-4
+    rays_per_view: int = 0  # pixels of each view per iteration, drawn at random; 0: all of them
     seed: int = 0
 
 
@@ -43,25 +46,32 @@ class ViewFitSpec:
 class TargetView:
     """One camera's target images, flat per pixel (row-major)."""
 
-    rays: tuple                # the camera's Dr.Jit (origins, directions)
+    origins: torch.Tensor      # (N, 3) float64 the camera's rays, one per pixel
+    directions: torch.Tensor   # (N, 3) float64 unit directions
     resolution: tuple[int, int]
     depth: torch.Tensor        # (N,) ray distance, 0 where there is no surface
     normals: torch.Tensor      # (N, 3) unit normals
     footprint: float           # a pixel's size at the shape (the rig's), for the normals' spacing
 
-    @property
-    def hit(self) -> torch.Tensor:
-        return self.depth > 0
+
+def schedule_levels(text: str) -> list[tuple[int, int]] | None:
+    """The (image size, iterations) levels of a ``size:iterations,...`` schedule, or None where it is none."""
+    try:
+        levels = [tuple(int(number) for number in level.split(":")) for level in text.split(",")]
+    except ValueError:
+        return None
+    if not levels or any(len(level) != 2 or not 8 <= level[0] <= 1024 or level[1] < 1 for level in levels):
+        return None
+    return levels
 
 
 def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], list[TargetView]], fit: ViewFitSpec = ViewFitSpec(),
-              progress: bool = False, label: str = "views") -> tuple[object, list[float]]:
+              progress: bool = False, label: str = "views", timings: dict | None = None) -> tuple[object, list[float]]:
     """A one-shape auto-decoder around the frozen ``network`` fitted to ``views_at(resolution)`` for each
-    level, starting from ``initial_codes`` (a one-shape codes state); and the loss per iteration."""
+    level, starting from ``initial_codes`` (a one-shape codes state); and the loss per iteration.
+    ``timings``, where given, gathers the seconds spent in each part of the iterations (:data:`FIT_PARTS`)."""
     from tqdm import tqdm
 
-    from sdfrender.render.evaluators import TorchEvaluator
-    from sdfrender_model.field import ShapeField
     from sdfrender_model.network import AutoDecoder
     from sdfrender_model.random_state import private_rng
 
@@ -69,33 +79,82 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
     # the code unbounded while it is fitted, as DeepSDF's reconstruction fits codes
     model = AutoDecoder.one_shape(network, replace(training, code_max_norm=0.0), initial_codes)
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
-    index = torch.zeros(1, dtype=torch.long)
+    clock = _PartClock(timings if timings is not None else {})
     losses = []
-
-    def sdf(points: torch.Tensor) -> torch.Tensor:
-        return model(points[None].float(), index)[0]
-
     with private_rng(fit.seed):
         bar = tqdm(total=sum(fit.iterations), desc=f"fit {label}", unit="it", disable=not progress, file=sys.stderr)
         for level, iterations in zip(fit.levels, fit.iterations):
             targets = views_at(level)
             for _ in range(iterations):
-                evaluator = TorchEvaluator(ShapeField(model, 0))  # marches a copy of the current code
-                loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
-                for target in targets:
-                    view = differentiable_view(sdf, evaluator, target.rays, target.resolution, normal_spacing=target.footprint / 2,
-                                               silhouette_rays=target.hit)
-                    loss = loss + (fit.depth_weight * depth_loss(view, target.depth)
-                                   + fit.normal_weight * normal_loss(view, target.normals, target.hit)
-                                   + fit.silhouette_weight * silhouette_loss(view, target.hit)) / len(targets)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
+                loss = _iteration_loss(model, targets, fit, clock)
+                with clock("backward"):
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                with clock("step"):
+                    optimizer.step()
                 losses.append(loss.item())
                 bar.update()
                 bar.set_postfix(level=level, loss=f"{losses[-1]:.4f}")
         bar.close()
     return model.eval(), losses
+
+
+FIT_PARTS = ("trace", "attach", "backward", "step")  # where a fit iteration's time goes
+
+
+def _iteration_loss(model, targets: list[TargetView], fit: ViewFitSpec, clock) -> torch.Tensor:
+    """One iteration's loss: the pixels drawn from every view (all, or ``fit.rays_per_view`` of each at
+    random) traced in one wavefront with the current code, their images attached to it, and compared."""
+    import mitsuba as mi
+
+    from sdfrender.render.differentiable import attach
+    from sdfrender.render.evaluators import TorchEvaluator
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
+    from sdfrender_model.field import ShapeField
+
+    index = torch.zeros(1, dtype=torch.long)
+
+    def sdf(points: torch.Tensor) -> torch.Tensor:
+        return model(points[None].float(), index)[0]
+
+    picks = [_pixels(target, fit.rays_per_view) for target in targets]
+    origins = torch.cat([target.origins[pick] for target, pick in zip(targets, picks)])
+    directions = torch.cat([target.directions[pick] for target, pick in zip(targets, picks)])
+    depth = torch.cat([target.depth[pick] for target, pick in zip(targets, picks)])
+    normals = torch.cat([target.normals[pick] for target, pick in zip(targets, picks)])
+    with clock("trace"):
+        evaluator = TorchEvaluator(ShapeField(model, 0))  # marches a copy of the current code
+        settings = TraceSettings(normals=False).for_pixels(targets[0].footprint)
+        rays = [mi.Vector3f(part.T.float().numpy()) for part in (origins, directions)]
+        traced = trace(*rays, evaluator, (len(depth), 1), settings).image.depth.reshape(-1)
+    with clock("attach"):
+        target_hit = depth > 0
+        view = attach(sdf, origins, directions, torch.from_numpy(traced.astype("float64")),
+                      normal_spacing=targets[0].footprint / 2, silhouette_rays=target_hit)
+        return (fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+                + fit.depth_weight * depth_loss(view, depth) + fit.normal_weight * normal_loss(view, normals, target_hit)
+                + fit.silhouette_weight * silhouette_loss(view, target_hit))
+
+
+def _pixels(target: TargetView, count: int) -> torch.Tensor:
+    """Indices of ``count`` of the view's pixels drawn without replacement (every pixel where ``count`` is 0 or more)."""
+    pixels = len(target.depth)
+    return torch.arange(pixels) if not count or count >= pixels else torch.randperm(pixels)[:count]
+
+
+class _PartClock:
+    """``with clock(part):`` adds the block's seconds to ``seconds[part]``."""
+
+    def __init__(self, seconds: dict):
+        self.seconds = seconds
+
+    @contextmanager
+    def __call__(self, part: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[part] = self.seconds.get(part, 0.0) + time.perf_counter() - start
 
 
 def mean_codes(model) -> dict[str, torch.Tensor]:
@@ -120,7 +179,7 @@ def mesh_views(mesh, rig_name_or_path: str, frames: list[int] | None = None) -> 
         for frame in frames if frames is not None else range(rig.frames):
             camera = rig.camera(frame)
             image = render_mesh(shape, camera)
-            views.append(TargetView(camera.rays, (resolution, resolution), torch.from_numpy(image.depth.reshape(-1).astype(np.float64)),
+            views.append(TargetView(*rays_as_tensors(camera.rays), (resolution, resolution), torch.from_numpy(image.depth.reshape(-1).astype(np.float64)),
                                     torch.from_numpy(image.normals.reshape(-1, 3).astype(np.float64)), rig.pixel_footprint()))
         return views
 

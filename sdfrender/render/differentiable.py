@@ -8,7 +8,10 @@ parameters live:
 
 - **depth** by implicit differentiation at the hit: with f(x*) = 0,
   t = t* - (f(x*) - f*) / (grad f(x*) . d), f* and the slope detached, has
-  the value t* and the exact first-order gradient -(df/dtheta) / (grad f . d);
+  the value t* and the exact first-order gradient -(df/dtheta) / (grad f . d).
+  The tracer's hit (fp32, |f| below its tolerance) is taken one Newton step
+  closer to the root in the same expression (f not detached there), in the
+  SDF's own precision: images of a float64 SDF are float64-accurate;
 - **normals** grad f / |grad f| at x = o + t d, which moves with the
   parameters, through second derivatives (torch's double backward). A ReLU
   network (DeepSDF) is piecewise linear: its gradient is constant on each
@@ -76,12 +79,15 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
     normals = origins.new_zeros(count, 3)
     if hit.any():
         o, d = origins[hit], directions[hit]
-        t_star = _newton_step(sdf, o, d, hit_depth[hit])
-        at_hit = (o + t_star[:, None] * d).requires_grad_(True)
+        t_traced = hit_depth[hit]
+        at_hit = (o + t_traced[:, None] * d).requires_grad_(True)
         value = sdf(at_hit).double()
-        gradient, = torch.autograd.grad(value.sum(), at_hit, create_graph=True)
-        slope = (gradient * d).sum(dim=-1).detach()
-        t = t_star - (value - value.detach()) / slope  # the value of t*, the gradient of the hit
+        gradient, = torch.autograd.grad(value.sum(), at_hit, retain_graph=True)
+        slope = (gradient * d).sum(dim=-1)
+        # a Newton step to the root where the ray meets the surface head-on enough, in the SDF's own
+        # precision, whose gradient is the hit's (the slope detached): -(df/dtheta) / (grad f . d)
+        newton = slope < -1e-3
+        t = t_traced - torch.where(newton, value, value - value.detach()) / slope
         moved = o + t[:, None] * d
         if normal_spacing is None:
             moved_gradient, = torch.autograd.grad(sdf(moved).double().sum(), moved, create_graph=True)
@@ -94,17 +100,6 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
     if missed.any():
         min_sdf = min_sdf.index_put((missed,), _smallest_along(sdf, origins[missed], directions[missed], samples))
     return DifferentiableView(hit, depth, normals, min_sdf)
-
-
-def _newton_step(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """The tracer's hits (fp32, |f| below its tolerance) one Newton step along the ray closer to the root, in
-    the SDF's own precision (no gradients to the parameters): images of a float64 SDF are then float64-exact."""
-    points = (origins + t[:, None] * directions).requires_grad_(True)
-    value = sdf(points).double()
-    gradient, = torch.autograd.grad(value.sum(), points)
-    slope = (gradient * directions).sum(dim=-1)
-    step = torch.where(slope < -1e-3, value.detach() / slope, torch.zeros_like(slope))
-    return t - step
 
 
 def _central_differences(sdf: TorchSDF, points: torch.Tensor, spacing: float) -> torch.Tensor:

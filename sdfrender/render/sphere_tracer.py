@@ -84,6 +84,7 @@ class TraceSettings:
     # largest bf16 error near the surface of trained DeepSDFs, points kept in fp32, was 6.4e-4 to 1.3e-3 (docs/tracer.md)
     band_over_error: float = 2.0  # ... and below this times the evaluator's own measured march_error
     normal_batch: int = 2**17  # points per reverse-mode pass of the normals (half of 4 frames' pixels at 256^2)
+    normals: bool = True  # False: depth from the refinement alone and no normals (for callers that attach their own)
     # rays traced in one wavefront at most (4 frames of 1024^2): its memory grows with its rays, about 660 bytes
     # a ray for the paper-size DeepSDF (a 4-frame trace at 1024^2 peaked at 2.9 GB; bench/HISTORY.md)
     wavefront_rays: int = 4 * 1024**2
@@ -253,12 +254,17 @@ def _trace(origins, directions, evaluator, resolution, settings, empty_space) ->
     t_estimate = dr.select(dr.isfinite(t_estimate), t_estimate, t1)
     bracket = dr.abs(t1 - t0)
 
+    index = np.array(ray)
+    if not settings.normals:
+        depth[index] = np.array(t_estimate)
+        return TraceResult(DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3)), evaluations,
+                           int(unconverged), _stage_counts(marched, hit, evaluations))
+
     # 5. normals and a last Newton step from reverse-mode passes
     f, gradient = _values_and_gradients(evaluator, o + d * t_estimate, settings.normal_batch)
     slope = dr.dot(gradient, d)
     correction = dr.select(slope < -1e-3, -f / slope, 0.0)
     t_final = t_estimate + dr.clip(correction, -bracket, bracket)
-    index = np.array(ray)
     depth[index] = np.array(t_final)
     normals[index] = np.array(dr.normalize(gradient)).T
     image = DepthNormals(depth.reshape(height, width), normals.reshape(height, width, 3))

@@ -93,7 +93,7 @@ def test_a_checkpoint_that_would_run_code_is_refused_and_runs_nothing(tmp_path, 
 def test_a_fitted_code_that_would_run_code_is_refused_and_runs_nothing(tmp_path, capsys):
     marker = tmp_path / "pwned"
     experiment = copy_shipped(tmp_path / "experiment")
-    code = experiment / "reconstructions" / "test" / "codes" / "cc0" / "crafted.pt"
+    code = experiment / "reconstructions" / "test" / "sdf" / "codes" / "cc0" / "crafted.pt"
     code.parent.mkdir(parents=True)
     torch.save({"codes": {}, "losses": RunsCode(marker)}, code)
     assert main(["render", "--shape", "cc0/crafted", "--experiment", str(experiment), "--frames", "1", "--resolution", "16",
@@ -185,12 +185,12 @@ def test_a_crafted_checkpoints_shape_ids_never_reach_a_path(tmp_path, capsys):
 
 def test_a_crafted_reconstruction_manifest_fails_only_its_bad_entry(experiment, tmp_path, capsys):
     copy = shutil.copytree(experiment, tmp_path / "experiment")
-    manifest = copy / "reconstructions" / "train" / "reconstruct.json"
+    manifest = copy / "reconstructions" / "train" / "learned" / "reconstruct.json"
     record = json.loads(manifest.read_text())
     record["shapes"]["../../../victim"] = {"status": "ok"}
     manifest.write_text(json.dumps(record))
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 1
-    metrics = json.loads((copy / "eval" / "metrics.json").read_text())
+    metrics = json.loads((copy / "eval" / "train" / "learned" / "metrics.json").read_text())
     assert metrics["shapes_ok"] == 4 and "invalid shape id" in metrics["shapes"]["../../../victim"]["error"]
     assert not (tmp_path / "victim").exists()
 
@@ -381,15 +381,15 @@ def test_a_failing_evaluation_leaves_the_previous_complete_outputs(experiment, t
 
     copy = shutil.copytree(experiment, tmp_path / "experiment")
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 0
-    outputs = {name: (copy / "eval" / name).read_bytes() for name in ("metrics.json", "metrics.csv", "report.html")}
-    shutil.rmtree(copy / "reconstructions" / "train" / "meshes" / "demo")  # the next run's metrics differ
+    outputs = {name: (copy / "eval" / "train" / "learned" / name).read_bytes() for name in ("metrics.json", "metrics.csv", "report.html")}
+    shutil.rmtree(copy / "reconstructions" / "train" / "learned" / "meshes" / "demo")  # the next run's metrics differ
 
     def broken(*_):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(sdfrender.eval.evaluate, "report_page", broken)
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2
-    assert {name: (copy / "eval" / name).read_bytes() for name in outputs} == outputs
+    assert {name: (copy / "eval" / "train" / "learned" / name).read_bytes() for name in outputs} == outputs
 
 
 # 7. Killing prepare leaves no worker behind
@@ -592,15 +592,15 @@ def test_an_obj_with_latin1_comments_loads_and_random_bytes_say_what_they_are(tm
 
 def test_evaluate_fails_a_shape_whose_files_are_missing_and_exits_1(experiment, tmp_path, capsys):
     copy = shutil.copytree(experiment, tmp_path / "experiment")
-    meshes = sorted((copy / "reconstructions" / "train" / "meshes").rglob("*.ply"))
+    meshes = sorted((copy / "reconstructions" / "train" / "learned" / "meshes").rglob("*.ply"))
     meshes[0].unlink()
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 1
-    metrics = json.loads((copy / "eval" / "metrics.json").read_text())
+    metrics = json.loads((copy / "eval" / "train" / "learned" / "metrics.json").read_text())
     assert metrics["shapes_ok"] == 3 and metrics["shapes_failed"] == 1
     for mesh in meshes[1:]:
         mesh.unlink()
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 1
-    assert "0 shapes scored, 4 failed" in capsys.readouterr().out
+    assert "0 shapes of split 'train' from learned scored, 4 failed" in capsys.readouterr().out
 
 
 def test_evaluate_fails_a_shape_whose_gt_mesh_is_missing_without_stopping(experiment, four_shapes, tmp_path, capsys):
@@ -611,7 +611,7 @@ def test_evaluate_fails_a_shape_whose_gt_mesh_is_missing_without_stopping(experi
     rig = tmp_path / "small.json"
     rig.write_text(json.dumps({"frames": 1, "elevation_deg": [20], "distance": 3.0, "fov_deg": 40, "resolution": 16}))
     assert main(["evaluate", str(copy), "--split", "train", "--data", str(data), "--rig", str(rig), "--quiet"]) == 1
-    metrics = json.loads((copy / "eval" / "metrics.json").read_text())
+    metrics = json.loads((copy / "eval" / "train" / "learned" / "metrics.json").read_text())
     assert "box.ply is missing" in metrics["shapes"]["demo/box"]["error"] and metrics["shapes_ok"] == 3
 
 
@@ -622,7 +622,7 @@ def test_report_links_of_ids_with_url_characters_are_encoded(tmp_path):
     from sdfrender.eval.report import write_report
 
     shape_id = "cls/a#1?b%"
-    frame = tmp_path / "eval" / "renders" / "cls" / "a#1?b%" / "frames" / "000"
+    frame = tmp_path / "eval" / "test" / "sdf" / "renders" / "cls" / "a#1?b%" / "frames" / "000"
     frame.mkdir(parents=True)
     (frame / "gt_shaded.png").write_bytes(b"")
     metrics = {"split": "test", "shapes_ok": 1, "shapes_failed": 0, "conventions": {}, "summary": {},
@@ -655,7 +655,7 @@ def test_reconstruct_removes_its_stale_temporaries_and_render_never_lists_them(e
     from sdfrender.experiment.shapes import reconstructed_ids
 
     copy = shutil.copytree(experiment, tmp_path / "experiment")
-    stale = copy / "reconstructions" / "train" / "codes" / "demo" / "box.tmp-999.pt"
+    stale = copy / "reconstructions" / "train" / "learned" / "codes" / "demo" / "box.tmp-999.pt"
     stale.write_bytes(b"cut short")
     assert "demo/box.tmp-999" not in reconstructed_ids(copy)
     assert main(["reconstruct", str(copy), "--split", "train", "--input", "learned", "--resolution", "32", "--quiet"]) == 0

@@ -83,5 +83,5 @@ def test_a_user_module_named_model_is_not_shadowed(installed_wheel, tmp_path):
 def test_the_demo_runs_from_the_wheel_outside_the_checkout(installed_wheel, tmp_path):
     demo = run_outside(installed_wheel, tmp_path, "demo", "--out", "demo", "--quiet")
     assert demo.returncode == 0, demo.stdout + demo.stderr
-    metrics = json.loads((tmp_path / "demo" / "experiment" / "eval" / "metrics.json").read_text())
+    metrics = json.loads((tmp_path / "demo" / "experiment" / "eval" / "train" / "learned" / "metrics.json").read_text())
     assert metrics["shapes_failed"] == 0 and metrics["shapes_ok"] == 7

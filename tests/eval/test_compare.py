@@ -11,13 +11,13 @@ from sdfrender.eval.compare import COLUMNS, variant_name
 from sdfrender_model.spec import SHIPPED_SPECS, load_spec
 
 
-def evaluated(root, spec_name, chamfer, split="test"):
+def evaluated(root, spec_name, chamfer, split="test", input="sdf"):
     experiment = root / spec_name
-    (experiment / "eval").mkdir(parents=True)
+    (experiment / "eval" / split / input).mkdir(parents=True)
     shutil.copy(SHIPPED_SPECS / f"{spec_name}.json", experiment / "spec.json")
     summary = {name: {"mean": chamfer, "median": chamfer / 2} for name, _ in COLUMNS}
-    (experiment / "eval" / "metrics.json").write_text(json.dumps(
-        {"split": split, "shapes_ok": 8, "shapes_failed": 0, "summary": summary, "shapes": {}}))
+    (experiment / "eval" / split / input / "metrics.json").write_text(json.dumps(
+        {"split": split, "input": input, "shapes_ok": 8, "shapes_failed": 0, "summary": summary, "shapes": {}}))
     return experiment
 
 
@@ -42,7 +42,7 @@ def test_compare_orders_rows_as_the_paper_and_marks_the_best(tmp_path, capsys):
                                                 "local codes + attention: self-attention + PE (L=3)"]
     assert rows[0]["chamfer_deepsdf_median"] == "2.0" and int(rows[0]["parameters"]) > 100_000
     markdown = (out / "compare.md").read_text()
-    assert "| attention: self-attention | `attention-self-cpu` | 8 | **2** | **1** |" in markdown
+    assert "| attention: self-attention | `attention-self-cpu` | sdf | 8 | **2** | **1** |" in markdown
     assert markdown in capsys.readouterr().out
     html = (out / "compare.html").read_text()
     assert html.count("<svg") == 5 and "<b>2</b>" in html
@@ -52,6 +52,20 @@ def test_compare_orders_rows_as_the_paper_and_marks_the_best(tmp_path, capsys):
 def test_compare_names_the_experiment_that_is_not_ready(tmp_path, capsys):
     ready = evaluated(tmp_path, "deepsdf-cpu", 1.0, split="air")
     assert main(["compare", str(ready), str(tmp_path / "missing"), "--split", "air"]) == 2
-    assert "missing: not evaluated; run 'sdfrender evaluate" in capsys.readouterr().err
+    assert "missing: split 'air' not evaluated; run 'sdfrender evaluate" in capsys.readouterr().err
     assert main(["compare", str(ready)]) == 2
-    assert "evaluates split 'air', not 'test'" in capsys.readouterr().err
+    assert "split 'test' not evaluated" in capsys.readouterr().err
+    assert main(["compare", str(ready), "--split", "air", "--input", "views"]) == 2
+    assert "from input 'views'; run 'sdfrender evaluate" in capsys.readouterr().err
+
+
+def test_evaluations_of_one_split_from_different_inputs_are_rows_side_by_side(tmp_path):
+    experiment = evaluated(tmp_path, "deepsdf-cpu", 4.0)
+    evaluated(tmp_path, "deepsdf-cpu", 6.0, input="views")
+    out = tmp_path / "compare"
+    assert main(["compare", str(experiment), "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "compare.csv").open()))
+    assert [(row["input"], row["chamfer_deepsdf_mean"]) for row in rows] == [("sdf", "4.0"), ("views", "6.0")]
+    assert "(views)" in (out / "chamfer.svg").read_text()
+    assert main(["compare", str(experiment), "--input", "views", "--out", str(out)]) == 0
+    assert [row["input"] for row in csv.DictReader((out / "compare.csv").open())] == ["views"]

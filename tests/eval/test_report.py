@@ -29,7 +29,7 @@ def fake_evaluation(experiment, with_renders=True):
     (experiment / "logs" / "train.jsonl").write_text("".join(json.dumps({"epoch": e, "loss": 1.0 / e}) + "\n" for e in range(1, 50)))
     (experiment / "spec.json").write_text('{"network": {"latent_size": 64}}')
     if with_renders:
-        view = experiment / "eval" / "renders" / "cls" / "a" / "frames" / "000"
+        view = experiment / "eval" / "test" / "sdf" / "renders" / "cls" / "a" / "frames" / "000"
         for name, _ in THUMBNAILS:
             write_png(view / f"{name}.png", np.full((8, 8, 3), 128, np.uint8))
     return metrics
@@ -51,7 +51,7 @@ def test_the_page_counts_images_that_do_not_load(tmp_path):
     metrics = fake_evaluation(tmp_path)
     report = write_report(tmp_path, metrics)
     assert 'data-broken-images="0"' in load_in_browser(report, ARTIFACTS / "report_ok.png")
-    (tmp_path / "eval" / "renders" / "cls" / "a" / "frames" / "000" / "depth_error.png").unlink()
+    (tmp_path / "eval" / "test" / "sdf" / "renders" / "cls" / "a" / "frames" / "000" / "depth_error.png").unlink()
     page = load_in_browser(report, ARTIFACTS / "report_broken.png")
     assert 'data-broken-images="1"' in page and f'data-images="{len(THUMBNAILS)}"' in page
 

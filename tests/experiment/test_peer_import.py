@@ -72,9 +72,9 @@ def test_imported_sdf_equals_the_peers_values_for_every_code(peer, imported, tmp
 def test_the_import_records_its_source_and_keeps_the_peers_reconstruction_split(imported):
     record = json.loads((imported["attention-paper-small"] / "import.json").read_text())
     assert record["architecture"] == "models" and record["epoch"] == 400 and record["reconstructed"] == ["cc0/bob"]
-    manifest = json.loads((imported["attention-paper-small"] / "reconstructions" / "test_split" / "reconstruct.json").read_text())
+    manifest = json.loads((imported["attention-paper-small"] / "reconstructions" / "test_split" / "imported" / "reconstruct.json").read_text())
     assert manifest["shapes"]["cc0/bob"]["status"] == "failed" and "no surface" in manifest["shapes"]["cc0/bob"]["error"]
-    assert (imported["deepsdf-small"] / "reconstructions" / "test_split" / "meshes" / "cc0" / "bob.ply").is_file()
+    assert (imported["deepsdf-small"] / "reconstructions" / "test_split" / "imported" / "meshes" / "cc0" / "bob.ply").is_file()
 
 
 def peer_copy(peer: str, tmp_path: Path) -> Path:
@@ -115,9 +115,9 @@ def test_export_writes_the_peers_own_files_back_and_import_of_the_export_is_exac
     after = torch.load(tmp_path / "round-trip" / "checkpoints" / "latest.pt", weights_only=True)
     assert before["shape_ids"] == after["shape_ids"] and before["spec"] == after["spec"]
     assert all(torch.equal(before["model"][name], after["model"][name]) for name in before["model"])
-    manifest = json.loads((tmp_path / "round-trip" / "reconstructions" / "test_split" / "reconstruct.json").read_text())
+    manifest = json.loads((tmp_path / "round-trip" / "reconstructions" / "test_split" / "imported" / "reconstruct.json").read_text())
     assert manifest["shapes"]["cc0/bob"]["mesh"] == "peer"  # the exported Reconstructions/.../Meshes/ file, copied
-    code = "reconstructions/test_split/codes/cc0/bob.pt"
+    code = "reconstructions/test_split/imported/codes/cc0/bob.pt"
     assert torch.equal(torch.load(imported["deepsdf-small"] / code, weights_only=True)["codes"]["latent.weight"],
                        torch.load(tmp_path / "round-trip" / code, weights_only=True)["codes"]["latent.weight"])
 
@@ -148,12 +148,12 @@ def test_every_command_runs_on_imported_experiments(peer_dataset, tmp_path):
     rig.write_text(json.dumps({"frames": 2, "elevation_deg": 20, "distance": 3.0, "fov_deg": 40, "resolution": 48}))
     assert main(["evaluate", str(deepsdf), "--split", "test_split", "--rig", str(rig), "--quiet"]) == 0
     assert main(["evaluate", str(attention), "--split", "test_split", "--quiet", "--no-images"]) == 1  # the failed fit
-    metrics = json.loads((attention / "eval" / "metrics.json").read_text())
+    metrics = json.loads((attention / "eval" / "test_split" / "imported" / "metrics.json").read_text())
     assert metrics["shapes"]["cc0/bob"]["status"] == "failed"
-    assert "Imported from a <b>models</b>" in (attention / "eval" / "report.html").read_text()
+    assert "Imported from a <b>models</b>" in (attention / "eval" / "test_split" / "imported" / "report.html").read_text()
     assert main(["reconstruct", str(attention), "--split", "train_split", "--input", "sdf", "--iterations", "5",
                  "--samples", "512", "--resolution", "32", "--quiet"]) in (0, 1)
-    assert (attention / "reconstructions" / "train_split" / "codes" / "cc0" / "spot.pt").is_file()
+    assert (attention / "reconstructions" / "train_split" / "sdf" / "codes" / "cc0" / "spot.pt").is_file()
     assert main(["render", "--experiment", str(attention), "--shape", "cc0/spot", "--frames", "1", "--resolution", "32",
                  "--quiet"]) == 0
     assert main(["compare", str(deepsdf), str(attention), "--split", "test_split", "--out", str(tmp_path / "compare")]) == 0
@@ -176,7 +176,7 @@ def test_split_files_named_from_a_folder_above_are_found(imported, tmp_path):
         specs[key] = f"examples/splits/{specs[key]}"
     (experiment / "specs.json").write_text(json.dumps(specs))
     assert import_peer(experiment, tmp_path / "exp") == 0
-    assert (tmp_path / "exp" / "reconstructions" / "test_split" / "codes" / "cc0" / "bob.pt").is_file()
+    assert (tmp_path / "exp" / "reconstructions" / "test_split" / "imported" / "codes" / "cc0" / "bob.pt").is_file()
 
 
 # --- bad input: one line, exit 2, nothing written --------------------------------------------------------------

@@ -16,7 +16,7 @@ import sdfrender_model.meshing
 from sdfrender.cli import main
 from sdfrender.data.normalization import Normalization
 from sdfrender.eval.mesh_metrics import METRIC_NAMES
-from sdfrender.experiment.layout import ReconstructionLayout, record_dataset
+from sdfrender.experiment.layout import EvaluationLayout, ReconstructionLayout, record_dataset
 from sdfrender_model.checkpoint import load_trained
 from sdfrender_model.fitting import FitSpec, fit_shape, surface_point_samples
 from sdfrender_model.network import SDFNetwork
@@ -57,7 +57,7 @@ def test_point_cloud_samples_straddle_the_surface():
 def test_reconstruct_and_evaluate_a_split(trained, capsys):
     experiment, samples = trained
     assert main(["reconstruct", str(experiment), *FAST]) == 0
-    layout = ReconstructionLayout(experiment, "train")
+    layout = ReconstructionLayout(experiment, "train", "sdf")
     manifest = json.loads(layout.manifest.read_text())
     assert sorted(manifest["shapes"]) == samples.shape_ids
     for shape_id, record in manifest["shapes"].items():
@@ -67,11 +67,11 @@ def test_reconstruct_and_evaluate_a_split(trained, capsys):
     assert layout.mesh(samples.shape_ids[0]).stat().st_mtime_ns == stamp
 
     assert main(["evaluate", str(experiment), "--split", "train", "--no-images"]) == 0
-    report = json.loads((experiment / "eval" / "metrics.json").read_text())
+    report = json.loads((experiment / "eval" / "train" / "sdf" / "metrics.json").read_text())
     assert report["shapes_ok"] == 4 and set(report["summary"]) == set(METRIC_NAMES)
     assert all(set(values) == {"mean", "median"} for values in report["summary"].values())
     assert "x1000" in report["conventions"]["chamfer_deepsdf"] and "images" not in report
-    rows = list(csv.DictReader((experiment / "eval" / "metrics.csv").open()))
+    rows = list(csv.DictReader((experiment / "eval" / "train" / "sdf" / "metrics.csv").open()))
     assert len(rows) == 4 and float(rows[0]["chamfer_deepsdf"]) >= 0
 
 
@@ -85,7 +85,7 @@ def test_reconstruct_from_points_and_in_the_original_frame(trained, four_shapes,
     experiment, samples = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     assert main(["reconstruct", str(copy), *FAST, "--input", "points", "--original-frame"]) == 0
-    layout = ReconstructionLayout(copy, "train")
+    layout = ReconstructionLayout(copy, "train", "points")
     shape_id = samples.shape_ids[0]
     normalized = trimesh.load(layout.mesh(shape_id), process=False).vertices
     original = trimesh.load(layout.mesh(shape_id, True), process=False).vertices
@@ -106,16 +106,46 @@ def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path,
     out = copy_trained(experiment, tmp_path / "exp")
     assert main(["reconstruct", str(out), *FAST]) == 1
     assert "no surface found" in capsys.readouterr().err
-    manifest = json.loads(ReconstructionLayout(out, "train").manifest.read_text())["shapes"]
+    manifest = json.loads(ReconstructionLayout(out, "train", "sdf").manifest.read_text())["shapes"]
     assert manifest[samples.shape_ids[1]]["status"] == "failed" and sum(r["status"] == "ok" for r in manifest.values()) == 3
     assert main(["evaluate", str(out), "--split", "train", "--no-images"]) == 1  # exit 1: a shape failed
-    assert json.loads((out / "eval" / "metrics.json").read_text())["shapes_failed"] == 1
+    assert json.loads((out / "eval" / "train" / "sdf" / "metrics.json").read_text())["shapes_failed"] == 1
+
+
+def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(trained, tmp_path, capsys):
+    experiment, samples = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    assert main(["reconstruct", str(copy), *FAST]) == 0
+    assert main(["reconstruct", str(copy), "--split", "train", "--input", "learned", "--resolution", "32", "--quiet"]) == 0
+    sdf, learned = (ReconstructionLayout(copy, "train", name) for name in ("sdf", "learned"))
+    assert all(layout.mesh(shape_id).is_file() for layout in (sdf, learned) for shape_id in samples.shape_ids)
+    assert json.loads(sdf.manifest.read_text())["settings"]["input"] == "sdf"
+    assert json.loads(learned.manifest.read_text())["settings"]["input"] == "learned"
+    assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2  # which one?
+    assert "split 'train' has reconstructions from sdf, learned; pass --input" in capsys.readouterr().err
+    for name in ("sdf", "learned"):
+        assert main(["evaluate", str(copy), "--split", "train", "--input", name, "--no-images", "--quiet"]) == 0
+        assert json.loads(EvaluationLayout(copy, "train", name).metrics.read_text())["input"] == name
+    assert "codes fitted to <b>learned</b>" in EvaluationLayout(copy, "train", "learned").report.read_text()
+    assert main(["compare", str(copy), "--split", "train", "--out", str(tmp_path / "compare")]) == 0
+    assert [row["input"] for row in csv.DictReader((tmp_path / "compare" / "compare.csv").open())] == ["sdf", "learned"]
+
+
+def test_reconstructions_in_the_layout_without_input_folders_are_named_with_what_to_move(trained, tmp_path, capsys):
+    experiment, _ = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    (copy / "reconstructions" / "train").mkdir(parents=True)
+    (copy / "reconstructions" / "train" / "reconstruct.json").write_text('{"settings": {"input": "sdf"}, "shapes": {}}')
+    for command in (["reconstruct", str(copy), *FAST], ["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]):
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert "layout without input folders; move its codes/" in err and len(err.strip().splitlines()) == 1
 
 
 def test_evaluate_runs_reconstruct_with_its_defaults_when_a_split_has_none(trained, monkeypatch, capsys):
     experiment, _ = trained
     calls = []
-    monkeypatch.setattr(sdfrender.experiment.reconstruct, "reconstruct", lambda *args, **kwargs: calls.append(args) or {"shapes": {}})
+    monkeypatch.setattr(sdfrender.experiment.reconstruct, "reconstruct", lambda *args, **kwargs: calls.append(args) or {"settings": {"input": args[3]}, "shapes": {}})
     assert main(["evaluate", str(experiment), "--split", "test", "--quiet"]) == 2
     (split, data, source, resolution, fit), = [call[1:6] for call in calls]
     assert (split, data, source, resolution, fit.iterations, fit.samples) == ("test", None, "sdf", 256, 800, 8000)

@@ -29,7 +29,7 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     arguments = ["reconstruct", str(experiment), "--data", str(spot_dataset), "--split", "train", "--input", "views",
                  "--views", "2", "--schedule", "16:4,24:2", "--resolution", "32", "--quiet"]
     assert main(arguments) == 0
-    split = experiment / "reconstructions" / "train"
+    split = experiment / "reconstructions" / "train" / "views"
     manifest = json.loads((split / "reconstruct.json").read_text())
     assert manifest["settings"]["input"] == "views" and manifest["settings"]["fit"]["levels"] == [16, 24]
     assert manifest["shapes"]["cc0/spot"]["status"] == "ok" and (split / "meshes" / "cc0" / "spot.ply").is_file()
@@ -38,6 +38,13 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     losses = torch.load(split / "codes" / "cc0" / "spot.pt", weights_only=True)["losses"]
     assert len(losses) == 6 and losses[-1] < losses[0]  # the fit lowers the image loss from the mean code
     assert main(arguments) == 0  # resumed: the finished shape is kept
+    # image metrics over the fitting views would flatter the fit: refused; over other views, scored as views
+    assert main(["evaluate", str(experiment), "--data", str(spot_dataset), "--split", "train", "--rig", "fitting", "--quiet"]) == 2
+    rig = tmp_path / "small.json"
+    rig.write_text(json.dumps({"frames": 1, "elevation_deg": 20, "distance": 3.0, "fov_deg": 40, "resolution": 16}))
+    assert main(["evaluate", str(experiment), "--data", str(spot_dataset), "--split", "train", "--rig", str(rig), "--quiet"]) == 0
+    metrics = json.loads((experiment / "eval" / "train" / "views" / "metrics.json").read_text())
+    assert metrics["input"] == "views" and metrics["shapes_ok"] == 1 and metrics["images"]["rig"] == str(rig)
 
 
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):

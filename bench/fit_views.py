@@ -1,0 +1,108 @@
+"""Codes fitted to images (``reconstruct --input views``) against codes fitted to SDF samples, per shape.
+
+For each of the first --shapes shapes of a split, in one run:
+- the view fit: from the experiment's mean code, to Mitsuba's depth, normal
+  and silhouette images of the dataset's mesh over the first --views views
+  of the fitting rig, coarse to fine (--schedule, --rays-per-view), as
+  ``reconstruct --input views`` fits;
+- the baseline: DeepSDF's fit of the same shape to its SDF samples (800
+  iterations of 8000 samples), as ``reconstruct --input sdf`` fits.
+Both are meshed at --resolution and scored as ``evaluate`` scores meshes
+(chamfer_deepsdf: mean squared nearest-neighbour distance both ways, summed,
+x1000, against 30000 of the dataset's surface samples). Prints each shape's
+seconds and Chamfer, the median ratio of the view fits' Chamfer to the
+baseline's, and a view-fit iteration's milliseconds split into trace (the
+march, no gradients), attach (the differentiable images' forward pass),
+backward and optimizer step.
+
+    python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
+        [--schedule 32:100,64:60,128:40] [--rays-per-view N] [--resolution 128] [--no-baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sdfrender.data.surface_samples import read_surface  # noqa: E402
+from sdfrender.eval.mesh_metrics import mesh_metrics  # noqa: E402
+from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
+from sdfrender.data.mesh_loading import TriangleMesh  # noqa: E402
+from sdfrender.data.sdf_samples import sample_surface  # noqa: E402
+from sdfrender.experiment.view_fitting import FIT_PARTS, ViewFitSpec, fit_views, mean_codes, mesh_views, schedule_levels  # noqa: E402
+from sdfrender.render.backend import use_backend  # noqa: E402
+from sdfrender_model.checkpoint import load_trained  # noqa: E402
+from sdfrender_model.field import ShapeField, default_precision  # noqa: E402
+from sdfrender_model.fitting import FitSpec, fit_shape  # noqa: E402
+from sdfrender_model.meshing import extract_mesh  # noqa: E402
+from sdfrender_model.samples import ShapeSamples  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiment", type=Path)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--shapes", type=int, default=8)
+    parser.add_argument("--views", type=int, default=8)
+    defaults = ViewFitSpec()
+    parser.add_argument("--schedule", default=",".join(f"{size}:{count}" for size, count in zip(defaults.levels, defaults.iterations)))
+    parser.add_argument("--rays-per-view", type=int, default=defaults.rays_per_view)
+    parser.add_argument("--resolution", type=int, default=128, help="marching-cubes cells per axis of both meshes")
+    parser.add_argument("--no-baseline", action="store_true", help="view fits only")
+    args = parser.parse_args()
+    use_backend("auto")
+    model, _, spec = load_trained(args.experiment)
+    dataset = experiment_dataset(args.experiment, args.data)
+    levels = schedule_levels(args.schedule)
+    fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
+                      rays_per_view=args.rays_per_view)
+    precision = default_precision()
+    print(f"view fit: {args.views} views of rig {fit.rig!r}, schedule {args.schedule}, "
+          f"{args.rays_per_view or 'all'} rays per view and iteration; baseline: SDF-sample fit, "
+          f"{FitSpec().iterations} iterations, {precision}; meshes at N = {args.resolution}")
+    print(f"{'shape':<24}{'views s':>9}{'chamfer':>10}{'sdf s':>8}{'chamfer':>10}{'ratio':>8}")
+    rows, timings, iterations = [], {}, 0
+    for shape_id in dataset.split_shapes(args.split)[: args.shapes]:
+        start = time.perf_counter()
+        fitted, losses = fit_views(model.network, spec.training, mean_codes(model),
+                                   mesh_views(dataset.mesh(shape_id), fit.rig, list(range(args.views))), fit, timings=timings)
+        view_chamfer = chamfer(fitted, args.resolution, precision, dataset.surface(shape_id))
+        view_s = time.perf_counter() - start
+        iterations += len(losses)
+        sdf_s = sdf_chamfer = float("nan")
+        if not args.no_baseline:
+            start = time.perf_counter()
+            samples = ShapeSamples.load([shape_id], [dataset.samples(shape_id)])
+            baseline, _ = fit_shape(model.network, spec.training, samples.positive[0], samples.negative[0], FitSpec(precision=precision))
+            sdf_chamfer = chamfer(baseline, args.resolution, precision, dataset.surface(shape_id))
+            sdf_s = time.perf_counter() - start
+        rows.append((view_s, view_chamfer, sdf_s, sdf_chamfer))
+        print(f"{shape_id:<24}{view_s:>9.1f}{view_chamfer:>10.3f}{sdf_s:>8.1f}{sdf_chamfer:>10.3f}"
+              f"{view_chamfer / sdf_chamfer:>8.2f}", flush=True)
+    view_s, view_chamfer, sdf_s, sdf_chamfer = np.median(np.array(rows), axis=0)
+    print(f"median: view fit {view_s:.1f} s and chamfer_deepsdf {view_chamfer:.3f}; SDF-sample fit {sdf_s:.1f} s and "
+          f"{sdf_chamfer:.3f}; median chamfer ratio {view_chamfer / sdf_chamfer:.2f}")
+    print("view-fit iteration: " + ", ".join(f"{part} {1000 * timings.get(part, 0.0) / iterations:.0f} ms" for part in FIT_PARTS)
+          + f" ({iterations} iterations)")
+
+
+def chamfer(fitted, resolution: int, precision: str, surface) -> float:
+    """chamfer_deepsdf of the fitted code's mesh against the dataset's ``surface`` file, sampled as
+    ``evaluate`` samples both (inf where the mesh has no surface)."""
+    mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
+    if not mesh.ok:
+        return float("inf")
+    rng = np.random.default_rng(0)
+    predicted = sample_surface(TriangleMesh(mesh.vertices.astype(np.float64), mesh.faces), 30000, rng)
+    return mesh_metrics(*predicted, *read_surface(surface, 30000, rng))["chamfer_deepsdf"]
+
+
+if __name__ == "__main__":
+    main()
