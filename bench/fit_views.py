@@ -30,12 +30,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sdfrender.data.mesh_loading import TriangleMesh  # noqa: E402
+from sdfrender.data.sdf_samples import sample_surface  # noqa: E402
 from sdfrender.data.surface_samples import read_surface  # noqa: E402
 from sdfrender.eval.mesh_metrics import mesh_metrics  # noqa: E402
 from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
-from sdfrender.data.mesh_loading import TriangleMesh  # noqa: E402
-from sdfrender.data.sdf_samples import sample_surface  # noqa: E402
-from sdfrender.experiment.view_fitting import FIT_PARTS, ViewFitSpec, fit_views, mean_codes, mesh_views, schedule_levels  # noqa: E402
+from sdfrender.experiment.view_fitting import (  # noqa: E402
+    FIT_PARTS, ViewFitSpec, fit_views, mean_codes, mesh_views, schedule_levels,
+)
 from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
 from sdfrender_model.field import ShapeField, default_precision  # noqa: E402

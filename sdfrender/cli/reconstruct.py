@@ -33,8 +33,14 @@ def add_parser(commands) -> None:
     view_defaults = ViewFitSpec()
     fitter.add_argument("--rig", default=view_defaults.rig,
                         help=f"--input views: shipped rig name or rig JSON of the views (default: {view_defaults.rig})")
-    fitter.add_argument("--views", type=integer(minimum=1), help="--input views: the rig's first this many frames "
-                        "(1: completion from a single view; default: all)")
+    fitter.add_argument("--images", type=Path, help="--input views: fit the user's own images instead, IMAGES/<class>/<id>/ "
+                        "holding cameras.json and NNN_depth.exr (ray distance), optional NNN_normal.exr and NNN_mask.png "
+                        "per view, in the shape's unit-sphere frame (docs/commands.md); the shapes are those folders")
+    fitter.add_argument("--views", type=integer(minimum=1), help="--input views: the rig's (or the images') first this many "
+                        "views (1: completion from a single view; default: all)")
+    fitter.add_argument("--rays-per-view", type=integer(minimum=0), default=view_defaults.rays_per_view,
+                        help="--input views: pixels of each view fitted per iteration, drawn at random (0: every pixel) "
+                        f"(default: {view_defaults.rays_per_view})")
     fitter.add_argument("--schedule", type=checked_text(_schedule_problem, "schedule"),
                         default=",".join(f"{size}:{count}" for size, count in zip(view_defaults.levels, view_defaults.iterations)),
                         help="--input views: image size:iterations per level, coarse to fine "
@@ -71,11 +77,13 @@ def run(args: argparse.Namespace) -> int:
     if args.input == "views":
         from sdfrender.render.backend import use_backend
 
-        load_rig(args.rig)  # a bad rig is refused before any shape is fitted
+        if args.images is None:
+            load_rig(args.rig)  # a bad rig is refused before any shape is fitted
         use_backend("auto")  # the views are traced and rendered in Dr.Jit and Mitsuba
         levels = schedule_levels(args.schedule)
         fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
-                          rig=args.rig, views=args.views or 0)
+                          rig=args.rig, images=str(args.images.resolve()) if args.images else "", views=args.views or 0,
+                          rays_per_view=args.rays_per_view)
     else:
         fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
                       precision=precision)

@@ -34,8 +34,17 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
     from sdfrender_model.checkpoint import load_trained
 
     trained = model, trained_ids, spec = load_trained(experiment)
-    dataset = experiment_dataset(experiment, data)
-    shape_ids = dataset.split_shapes(split)
+    if source == "views" and fit.images:  # the user's own images: every file checked before any fit
+        from sdfrender.experiment.view_images import image_shapes, image_views
+
+        if original_frame:
+            raise ReconstructError("--original-frame needs the dataset's normalization; images are fitted in the unit-sphere frame")
+        dataset, shape_ids = None, image_shapes(Path(fit.images))
+        frames = list(range(fit.views)) if fit.views else None
+        targets = {shape_id: image_views(Path(fit.images), shape_id, frames) for shape_id in shape_ids}
+    else:
+        dataset, targets = experiment_dataset(experiment, data), None
+        shape_ids = dataset.split_shapes(split)
     untrained = sorted(set(shape_ids) - set(trained_ids))
     if source == "learned" and untrained:
         raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
@@ -45,12 +54,15 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
     with exclusive_folder(layout.root, "reconstruct"):
         for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
             temporary.unlink()
-        return _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress)
+        return _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress, targets)
 
 
-def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress) -> dict:
+def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress, targets) -> dict:
+    """``targets``: where the views come from the user's images, each shape's ``views_at`` (else the views
+    are rendered from the dataset's meshes)."""
     from tqdm import tqdm
 
+    from sdfrender.experiment.view_fitting import fit_views, mean_codes
     from sdfrender_model.array_files import read_npz
     from sdfrender_model.field import ShapeField, default_precision
     from sdfrender_model.fitting import FitSpec, fit_shape
@@ -73,7 +85,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
             normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
                 if original_frame else None
             samples = None if source in ("learned", "views") else _fit_samples(dataset, shape_id, source)
-            if source == "views" and not dataset.mesh(shape_id).is_file():
+            if source == "views" and targets is None and not dataset.mesh(shape_id).is_file():
                 raise OSError(f"{dataset.mesh(shape_id)}: missing (the views are rendered from the dataset's mesh)")
         except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
             manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
@@ -81,7 +93,8 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
             write_json(layout.manifest, manifest)
             continue
         if source == "views":
-            fitted, losses = _view_fit(model, spec, dataset.mesh(shape_id), fit, progress, shape_id)
+            views_at = targets[shape_id] if targets is not None else _mesh_views(dataset.mesh(shape_id), fit)
+            fitted, losses = fit_views(model.network, spec.training, mean_codes(model), views_at, fit, progress, shape_id)
         elif samples is None:
             fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
         else:
@@ -118,13 +131,12 @@ def _read_manifest(layout: ReconstructionLayout) -> dict:
     return manifest
 
 
-def _view_fit(model, spec, mesh: Path, fit, progress: bool, shape_id: str):
-    """A shape's code fitted from the mean code to Mitsuba's images of its mesh over the fit's rig."""
-    from sdfrender.experiment.view_fitting import fit_views, mean_codes, mesh_views
+def _mesh_views(mesh: Path, fit):
+    """Mitsuba's images of a shape's mesh over the fit's rig (its first ``fit.views`` frames, or all)."""
+    from sdfrender.experiment.view_fitting import mesh_views
     from sdfrender.render.rigs import load_rig
 
-    frames = list(range(fit.views or load_rig(fit.rig).frames))
-    return fit_views(model.network, spec.training, mean_codes(model), mesh_views(mesh, fit.rig, frames), fit, progress, shape_id)
+    return mesh_views(mesh, fit.rig, list(range(fit.views or load_rig(fit.rig).frames)))
 
 
 def _learned_shape(model, spec, trained_ids: list[str], shape_id: str):

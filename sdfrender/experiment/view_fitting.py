@@ -31,7 +31,8 @@ from sdfrender.render.differentiable import depth_loss, normal_loss, rays_as_ten
 class ViewFitSpec:
     levels: tuple[int, ...] = (32, 64, 128)  # image sizes, coarse to fine
     iterations: tuple[int, ...] = (100, 60, 40)  # Adam iterations at each level
-    rig: str = "fitting"  # the views (reconstruct --input views renders the dataset's mesh over them)
+    rig: str = "fitting"  # the views (reconstruct --input views renders the dataset's mesh over them) ...
+    images: str = ""  # ... or a folder of the user's own images of each shape (sdfrender.experiment.view_images)
     views: int = 0  # the rig's first this many frames; 0: all of them
     lr: float = 5e-3
     depth_weight: float = 10.0  # DIST's weights: depth 10, normal 5, silhouette 1

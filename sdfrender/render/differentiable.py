@@ -133,8 +133,8 @@ def depth_loss(view: DifferentiableView, target_depth: torch.Tensor) -> torch.Te
 
 
 def normal_loss(view: DifferentiableView, target_normals: torch.Tensor, target_hit: torch.Tensor) -> torch.Tensor:
-    """Mean (1 - n . n_target) over the pixels hit in both; 0 where none."""
-    both = view.hit & target_hit
+    """Mean (1 - n . n_target) over the pixels hit in both whose target normal is known (not NaN); 0 where none."""
+    both = view.hit & target_hit & torch.isfinite(target_normals).all(dim=-1)
     if not both.any():
         return view.normals.sum() * 0
     return (1 - (view.normals[both] * target_normals[both]).sum(dim=-1)).mean()
