@@ -84,6 +84,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
             shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
         if images:
             _add_image_metrics(layout, out, dataset, shapes, evaluator, rig_used, progress)
+        curves = _add_fits(layout, out, shapes, reconstructions)
         scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
         names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
         summary = {name: _summary([entry[name] for entry in scored]) for name in names}
@@ -91,7 +92,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
                   "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
         if images:
             report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
-        page = report_page(Path(experiment), report)  # made first: a failure here leaves the old outputs
+        page = report_page(Path(experiment), report, curves)  # made first: a failure here leaves the old outputs
         write_json(out.metrics, report)
         with atomic_open(out.table, "w") as handle:
             handle.write(_csv(shapes))
@@ -138,6 +139,31 @@ def _add_image_metrics(layout: ReconstructionLayout, out: EvaluationLayout, data
             shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
             continue
         entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
+
+
+def _add_fits(layout: ReconstructionLayout, out: EvaluationLayout, shapes: dict, reconstructions: dict) -> dict[str, list[float]]:
+    """Each scored shape's fit: its loss summary from reconstruct.json into its entry, its view fit's images
+    (input views) copied beside its renders, so the report's folder holds all it shows; and the loss per
+    iteration of every fitted shape, by id."""
+    from sdfrender.utils.atomic_io import copy_file, is_temporary
+    from sdfrender_model.checkpoint import CheckpointError, load_tensors
+
+    curves = {}
+    for shape_id, entry in shapes.items():
+        summary = reconstructions[shape_id].get("fit_losses") if entry["status"] == "ok" else None
+        if not isinstance(summary, dict):
+            continue
+        entry["fit_losses"] = summary
+        try:
+            losses = load_tensors(layout.code(shape_id), "fitted code file").get("losses")
+        except (CheckpointError, AttributeError):
+            losses = None  # the code itself is checked where it is rendered; a curve is not worth a failure
+        if isinstance(losses, list) and all(isinstance(loss, float) for loss in losses):
+            curves[shape_id] = losses
+        views = layout.fitting_views(shape_id)
+        for image in sorted(path for path in views.glob("*.png") if not is_temporary(path)) if views.is_dir() else []:
+            copy_file(image, out.renders(shape_id) / "fitting_views" / image.name)
+    return curves
 
 
 def _finite_or_none(value: float) -> float | None:

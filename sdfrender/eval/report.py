@@ -28,6 +28,9 @@ from sdfrender.experiment.layout import INPUT_DESCRIPTIONS, EvaluationLayout, Ex
 from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
 from sdfrender.utils.atomic_io import atomic_open
 
+FITTING_THUMBNAILS = (("target", "fit: target depth"), ("fitted", "fit: fitted depth"), ("depth_error", "fit: depth error"))
+FIT_LOSSES = {"sdf": "fit loss (clamped L1 + code regularization)", "points": "fit loss (clamped L1 + code regularization)",
+              "views": "fit loss (depth, normal and silhouette terms + code regularization)"}
 THUMBNAILS = (("gt_shaded", "GT shaded"), ("neural_shaded", "neural shaded"), ("gt_normal", "GT normals"),
               ("neural_normal", "neural normals"), ("depth_error", "depth error"), ("normal_error", "normal error"))
 ROW_METRICS = ("chamfer_deepsdf", "fscore@0.01", "normal_consistency", "silhouette_iou", "depth_abs_mean",
@@ -74,14 +77,15 @@ def write_report(experiment: Path, metrics: dict) -> Path:
     return out
 
 
-def report_page(experiment: Path, metrics: dict) -> str:
-    """The HTML of ``EXP/eval/<split>/<input>/report.html`` for ``metrics`` (evaluate's metrics.json document)."""
+def report_page(experiment: Path, metrics: dict, fit_curves: dict[str, list[float]] | None = None) -> str:
+    """The HTML of ``EXP/eval/<split>/<input>/report.html`` for ``metrics`` (evaluate's metrics.json document)
+    and ``fit_curves``, each fitted shape's loss per iteration."""
     experiment = Path(experiment)
     out = evaluation_of(experiment, metrics).report
     sections = [
         _header(experiment, metrics),
         _summary_table(metrics),
-        _plots(experiment, metrics),
+        _plots(experiment, metrics, fit_curves or {}),
         _shape_rows(out.parent, metrics),
         _failures(metrics),
         _conventions(metrics),
@@ -147,18 +151,30 @@ def _summary_table(metrics: dict) -> str:
             "(failures excluded). Conventions below.</p>")
 
 
-def _plots(experiment: Path, metrics: dict) -> str:
+def _plots(experiment: Path, metrics: dict, fit_curves: dict[str, list[float]]) -> str:
     charts = []
     loss = _training_loss(experiment)
     if loss:
         charts.append(line_chart(loss, "training loss (clamped L1 + code regularization)", "epoch",
                                  "loss (log scale)", log_y=True))
+    if fit_curves:
+        what = FIT_LOSSES.get(metrics.get("input"), "fit loss")
+        charts.append(line_chart({shape_id: _thinned(losses) for shape_id, losses in fit_curves.items()},
+                                 f"{what} per iteration, one line per shape", "iteration", "loss (log scale)", log_y=True))
     shapes = {shape_id: entry for shape_id, entry in metrics["shapes"].items() if entry["status"] == "ok"}
     for name in DISTRIBUTIONS:
         if name in metrics["summary"]:
             charts.append(strip_chart({shape_id: entry.get(name) for shape_id, entry in shapes.items()},
                                       f"{name} per shape {METRICS[name].arrow}", METRICS[name].axis_label))
     return "<h2>Plots</h2><div class=\"plots\">" + "".join(charts) + "</div>" if charts else ""
+
+
+def _thinned(losses: list[float], points: int = 200) -> tuple[list[int], list[float]]:
+    """At most ``points`` of a loss curve, evenly spaced, the last one kept."""
+    iterations = list(range(0, len(losses), max(1, len(losses) // points)))
+    if iterations[-1] != len(losses) - 1:
+        iterations.append(len(losses) - 1)
+    return iterations, [losses[index] for index in iterations]
 
 
 def _training_loss(experiment: Path) -> dict[str, tuple[list[float], list[float]]]:
@@ -187,13 +203,18 @@ def _shape_rows(eval_folder: Path, metrics: dict) -> str:
                      f"<a href=\"{url}/render.json\">render.json</a>")
         else:
             figures, links = "<span class=\"note\">no renders (evaluated with --no-images)</span>", ""
+        fitting = f"renders/{shape_id}/fitting_views"
+        figures += "".join(f"<figure><a href=\"{url}/fitting_views/000_{file}.png\"><img src=\"{url}/fitting_views/000_{file}.png\" "
+                           f"alt=\"{escape(shape_id)} {label}\"></a>{label}</figure>"
+                           for file, label in FITTING_THUMBNAILS if (eval_folder / fitting / f"000_{file}.png").is_file())
         rows.append(f"<tr><td class=\"text\"><b>{escape(shape_id)}</b> &nbsp; {links}</td>{cells}</tr>"
                     f"<tr class=\"shape\"><td class=\"text\" colspan=\"{len(names) + 1}\"><div class=\"thumbs\">{figures}</div>"
                     "</td></tr>")
     legend = (f"<p class=\"note\">Thumbnails: evaluation view 0. Error maps use the Turbo colour map from 0 (blue) to "
               f"{DEPTH_ERROR_SCALE} unit-sphere units of depth or {NORMAL_ERROR_SCALE_DEG:g}\u00b0 of normal angle (red, "
               "clipped); magenta marks pixels that only one of GT and neural hits. The turntable shows GT | neural | "
-              "normal error.</p>")
+              "normal error. Codes fitted to views also show fitting view 0 (a view of the fitting rig, not of the "
+              "evaluation rig): the target's depth, the fitted code's, and their error.</p>")
     return (f"<h2>Shapes</h2>{legend}<table><tr><th class=\"text\">shape</th>{header}</tr>"
             + "".join(rows) + "</table>")
 

@@ -58,7 +58,7 @@ class ReconstructionLayout:
     split: str
     input: str
 
-    SUBFOLDERS = ("codes", "meshes", "meshes_original")
+    SUBFOLDERS = ("codes", "meshes", "meshes_original", "fitting_views")
 
     def __post_init__(self):
         check_input(self.input)
@@ -81,6 +81,10 @@ class ReconstructionLayout:
 
     def mesh(self, shape_id: str, original_frame: bool = False) -> Path:
         return shape_path(self.root / ("meshes_original" if original_frame else "meshes"), shape_id, ".ply")
+
+    def fitting_views(self, shape_id: str) -> Path:
+        """A view fit's images per fitting view: target, fitted and depth error (input views only)."""
+        return shape_path(self.root / "fitting_views", shape_id)
 
 
 def reconstructed_inputs(experiment: Path, split: str) -> list[str]:

@@ -194,7 +194,7 @@ def _write_reconstructions(layout: ReconstructionLayout, model, spec, shapes: li
         fitted = AutoDecoder.one_shape(model.network, spec.training, {"latent.weight": shape.code})
         with atomic_open(layout.code(shape.shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": []}, handle)
-        entry = {"status": "ok", "fit_loss": None, "mesh": "peer" if shape.mesh else "marching cubes"}
+        entry = {"status": "ok", "fit_losses": None, "mesh": "peer" if shape.mesh else "marching cubes"}
         if shape.mesh is not None:
             copy_file(shape.mesh, layout.mesh(shape.shape_id))
         else:

@@ -5,8 +5,11 @@ from different inputs sit side by side):
 ``codes/<class>/<id>.pt`` (the fitted codes' state and the fit's losses),
 ``meshes/<class>/<id>.ply`` (unit-sphere frame; ``--original-frame`` also
 writes ``meshes_original/`` in the mesh's input frame) and
-``reconstruct.json`` (per shape: status or error, seconds for fit and mesh,
-SDF evaluations used by meshing and by a dense grid). Every file is written
+``fitting_views/<class>/<id>/`` (view fits: per view the target's and the
+fitted code's depth and their depth error, as PNGs) and ``reconstruct.json``
+(per shape: status or error, the fit's first, final and best loss and the
+iteration of the best, seconds for fit and mesh, SDF evaluations used by
+meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
 an interrupted run are removed. One process writes a split's folder at a time.
 """
@@ -62,7 +65,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     are rendered from the dataset's meshes)."""
     from tqdm import tqdm
 
-    from sdfrender.experiment.view_fitting import fit_views, mean_codes
+    from sdfrender.experiment.view_fitting import fit_views, fitted_images, loss_summary, mean_codes, write_fitting_views
     from sdfrender_model.array_files import read_npz
     from sdfrender_model.field import ShapeField, default_precision
     from sdfrender_model.fitting import FitSpec, fit_shape
@@ -99,11 +102,13 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
             fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
         else:
             fitted, losses = fit_shape(model.network, spec.training, *samples, fit)
+        if source == "views":  # what the fit saw and reached, in the fit's seconds
+            write_fitting_views(layout.fitting_views(shape_id), fitted_images(fitted, views_at(fit.levels[-1])))
         fitted_at = time.perf_counter()
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
         mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
-        record.update(fit_loss=losses[-1] if losses else None, fit_seconds=round(fitted_at - start, 2),
+        record.update(fit_losses=loss_summary(losses), fit_seconds=round(fitted_at - start, 2),
                       mesh_seconds=round(time.perf_counter() - fitted_at, 2),
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
         if mesh.ok:

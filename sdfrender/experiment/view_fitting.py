@@ -158,6 +158,52 @@ class _PartClock:
             self.seconds[part] = self.seconds.get(part, 0.0) + time.perf_counter() - start
 
 
+def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
+    """Per target view, its (target, fitted) :class:`~sdfrender.render.depth_normals.DepthNormals`: the
+    fitted code traced through every pixel of the view."""
+    import mitsuba as mi
+    import numpy as np
+
+    from sdfrender.render.depth_normals import DepthNormals
+    from sdfrender.render.evaluators import TorchEvaluator
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
+    from sdfrender_model.field import ShapeField
+
+    evaluator = TorchEvaluator(ShapeField(model, 0))
+    pairs = []
+    for target in targets:
+        width, height = target.resolution
+        rays = [mi.Vector3f(part.T.float().numpy()) for part in (target.origins, target.directions)]
+        fitted = trace(*rays, evaluator, (width, height), TraceSettings().for_pixels(target.footprint)).image
+        normals = np.nan_to_num(target.normals.numpy()).reshape(height, width, 3).astype(np.float32)
+        pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), fitted))
+    return pairs
+
+
+def write_fitting_views(folder, pairs: list[tuple]) -> None:
+    """``NNN_target.png``, ``NNN_fitted.png`` (depth previews over one range) and ``NNN_depth_error.png``
+    (:data:`~sdfrender.render.turntable.DEPTH_ERROR_SCALE` as red; magenta where only one has surface) per view."""
+    from pathlib import Path
+
+    from sdfrender.render.image_files import depth_preview, error_maps, write_png
+    from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
+
+    for index, (target, fitted) in enumerate(pairs):
+        depths = [image.depth[image.hit] for image in (target, fitted) if image.hit.any()]
+        near, far = min(d.min() for d in depths), max(d.max() for d in depths)
+        for name, image in (("target", target), ("fitted", fitted)):
+            write_png(Path(folder) / f"{index:03d}_{name}.png", depth_preview(image.depth, near, far))
+        write_png(Path(folder) / f"{index:03d}_depth_error.png", error_maps(target, fitted, DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG)[0])
+
+
+def loss_summary(losses: list[float]) -> dict | None:
+    """First, final and best loss of a fit and the iteration (from 0) of the best; None for no fit."""
+    if not losses:
+        return None
+    best = min(range(len(losses)), key=losses.__getitem__)
+    return {"first": losses[0], "final": losses[-1], "best": losses[best], "best_iteration": best}
+
+
 def mean_codes(model) -> dict[str, torch.Tensor]:
     """The mean of a trained model's codes (and local MLPs), as a one-shape codes state: where a fit starts."""
     return {name: value.detach().mean(dim=0, keepdim=True) for name, value in model.codes.state_dict().items()}

@@ -126,7 +126,9 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
     for name in ("sdf", "learned"):
         assert main(["evaluate", str(copy), "--split", "train", "--input", name, "--no-images", "--quiet"]) == 0
         assert json.loads(EvaluationLayout(copy, "train", name).metrics.read_text())["input"] == name
-    assert "codes fitted to <b>learned</b>" in EvaluationLayout(copy, "train", "learned").report.read_text()
+    learned_page = EvaluationLayout(copy, "train", "learned").report.read_text()
+    assert "codes fitted to <b>learned</b>" in learned_page and "per iteration" not in learned_page  # nothing fitted
+    assert "fit loss (clamped L1 + code regularization) per iteration" in EvaluationLayout(copy, "train", "sdf").report.read_text()
     assert main(["compare", str(copy), "--split", "train", "--out", str(tmp_path / "compare")]) == 0
     assert [row["input"] for row in csv.DictReader((tmp_path / "compare" / "compare.csv").open())] == ["sdf", "learned"]
 

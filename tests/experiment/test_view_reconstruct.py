@@ -43,8 +43,20 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     rig = tmp_path / "small.json"
     rig.write_text(json.dumps({"frames": 1, "elevation_deg": 20, "distance": 3.0, "fov_deg": 40, "resolution": 16}))
     assert main(["evaluate", str(experiment), "--data", str(spot_dataset), "--split", "train", "--rig", str(rig), "--quiet"]) == 0
-    metrics = json.loads((experiment / "eval" / "train" / "views" / "metrics.json").read_text())
+    evaluation = experiment / "eval" / "train" / "views"
+    metrics = json.loads((evaluation / "metrics.json").read_text())
     assert metrics["input"] == "views" and metrics["shapes_ok"] == 1 and metrics["images"]["rig"] == str(rig)
+    # the fit's record, its images of what it saw and reached, and the report showing them
+    summary = manifest["shapes"]["cc0/spot"]["fit_losses"]
+    assert summary == {"first": losses[0], "final": losses[-1], "best": min(losses), "best_iteration": losses.index(min(losses))}
+    assert metrics["shapes"]["cc0/spot"]["fit_losses"] == summary
+    for view in ("000", "001"):
+        for image in ("target", "fitted", "depth_error"):
+            assert (split / "fitting_views" / "cc0" / "spot" / f"{view}_{image}.png").is_file()
+            assert (evaluation / "renders" / "cc0" / "spot" / "fitting_views" / f"{view}_{image}.png").is_file()
+    page = (evaluation / "report.html").read_text()
+    assert "fit: target depth" in page and "fitting_views/000_depth_error.png" in page
+    assert "fit loss (depth, normal and silhouette terms + code regularization) per iteration" in page
 
 
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
