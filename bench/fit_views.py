@@ -16,7 +16,7 @@ march, no gradients), attach (the differentiable images' forward pass),
 backward and optimizer step.
 
     python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
-        [--schedule 32:100,64:60,128:40] [--rays-per-view N] [--resolution 128] [--no-baseline]
+        [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--resolution 128] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -31,9 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sdfrender.data.mesh_loading import TriangleMesh  # noqa: E402
-from sdfrender.data.sdf_samples import sample_surface  # noqa: E402
-from sdfrender.data.surface_samples import read_surface  # noqa: E402
-from sdfrender.eval.mesh_metrics import mesh_metrics  # noqa: E402
+from sdfrender.eval.evaluate import mesh_scores  # noqa: E402
 from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 from sdfrender.experiment.view_fitting import (  # noqa: E402
     FIT_PARTS, ViewFitSpec, fit_views, mean_codes, mesh_views, schedule_levels,
@@ -96,14 +94,12 @@ def main() -> None:
 
 
 def chamfer(fitted, resolution: int, precision: str, surface) -> float:
-    """chamfer_deepsdf of the fitted code's mesh against the dataset's ``surface`` file, sampled as
-    ``evaluate`` samples both (inf where the mesh has no surface)."""
+    """chamfer_deepsdf of the fitted code's mesh against the dataset's ``surface`` file, as ``evaluate``
+    scores it (inf where the mesh has no surface)."""
     mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
     if not mesh.ok:
         return float("inf")
-    rng = np.random.default_rng(0)
-    predicted = sample_surface(TriangleMesh(mesh.vertices.astype(np.float64), mesh.faces), 30000, rng)
-    return mesh_metrics(*predicted, *read_surface(surface, 30000, rng))["chamfer_deepsdf"]
+    return mesh_scores(TriangleMesh(mesh.vertices.astype(np.float64), mesh.faces), surface)["chamfer_deepsdf"]
 
 
 if __name__ == "__main__":

@@ -74,14 +74,10 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
                 error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
                 shapes[shape_id] = {"status": "failed", "error": error}
                 continue
-            rng = np.random.default_rng(seed)
             try:
-                predicted = read_surface(layout.mesh(shape_id), points, rng)
-                truth = read_surface(dataset.surface(shape_id), points, rng)
+                shapes[shape_id] = {"status": "ok", **mesh_scores(layout.mesh(shape_id), dataset.surface(shape_id), points, seed)}
             except (OSError, ValueError) as error:  # MeshError, ShapeIdError: this shape alone fails
                 shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
-                continue
-            shapes[shape_id] = {"status": "ok", **mesh_metrics(*predicted, *truth)}
         if images:
             _add_image_metrics(layout, out, dataset, shapes, evaluator, rig_used, progress)
         curves = _add_fits(layout, out, shapes, reconstructions)
@@ -139,6 +135,16 @@ def _add_image_metrics(layout: ReconstructionLayout, out: EvaluationLayout, data
             shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
             continue
         entry.update({name: _finite_or_none(value) for name, value in report["image_metrics"].items()})
+
+
+def mesh_scores(predicted, truth: Path, points: int = 30000, seed: int = 0) -> dict[str, float]:
+    """The mesh metrics of a reconstruction (a mesh file or a :class:`~sdfrender.data.mesh_loading.TriangleMesh`)
+    against a shape's surface samples (``truth``), ``points`` of each drawn with one seeded generator."""
+    from sdfrender.data.sdf_samples import sample_surface
+
+    rng = np.random.default_rng(seed)
+    predicted = read_surface(predicted, points, rng) if isinstance(predicted, (str, Path)) else sample_surface(predicted, points, rng)
+    return mesh_metrics(*predicted, *read_surface(truth, points, rng))
 
 
 def _add_fits(layout: ReconstructionLayout, out: EvaluationLayout, shapes: dict, reconstructions: dict) -> dict[str, list[float]]:

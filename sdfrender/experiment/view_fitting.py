@@ -30,7 +30,7 @@ from sdfrender.render.differentiable import depth_loss, normal_loss, rays_as_ten
 @dataclass(frozen=True)
 class ViewFitSpec:
     levels: tuple[int, ...] = (32, 64, 128)  # image sizes, coarse to fine
-    iterations: tuple[int, ...] = (100, 60, 40)  # Adam iterations at each level
+    iterations: tuple[int, ...] = (60, 60, 40)  # Adam iterations at each level
     rig: str = "fitting"  # the views (reconstruct --input views renders the dataset's mesh over them) ...
     images: str = ""  # ... or a folder of the user's own images of each shape (sdfrender.experiment.view_images)
     views: int = 0  # the rig's first this many frames; 0: all of them
@@ -39,7 +39,7 @@ class ViewFitSpec:
     normal_weight: float = 5.0
     silhouette_weight: float = 1.0
     code_regularization: float = 1e-4
-    rays_per_view: int = 0  # pixels of each view per iteration, drawn at random; 0: all of them
+    rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
     seed: int = 0
 
 
@@ -87,12 +87,17 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
         for level, iterations in zip(fit.levels, fit.iterations):
             targets = views_at(level)
             for _ in range(iterations):
-                loss = _iteration_loss(model, targets, fit, clock)
+                rays = _draw(targets, fit.rays_per_view)
+                with clock("trace"):
+                    rays.traced = _traced_depth(model, rays, targets[0].footprint)
+                with clock("attach"):
+                    loss = _loss(model, rays, fit, targets[0].footprint)
                 with clock("backward"):
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                 with clock("step"):
-                    optimizer.step()
+                    if torch.isfinite(loss):  # a degenerate batch (NaN) leaves the code as it was
+                        optimizer.step()
                 losses.append(loss.item())
                 bar.update()
                 bar.set_postfix(level=level, loss=f"{losses[-1]:.4f}")
@@ -103,38 +108,52 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
 FIT_PARTS = ("trace", "attach", "backward", "step")  # where a fit iteration's time goes
 
 
-def _iteration_loss(model, targets: list[TargetView], fit: ViewFitSpec, clock) -> torch.Tensor:
-    """One iteration's loss: the pixels drawn from every view (all, or ``fit.rays_per_view`` of each at
-    random) traced in one wavefront with the current code, their images attached to it, and compared."""
+@dataclass
+class _Rays:
+    """The pixels an iteration fits: their rays and target images, flat, and the current code's hit depth."""
+
+    origins: torch.Tensor
+    directions: torch.Tensor
+    depth: torch.Tensor
+    normals: torch.Tensor
+    traced: torch.Tensor | None = None  # (N,) the current code's hit depth (0: a miss)
+
+
+def _draw(targets: list[TargetView], count: int) -> _Rays:
+    """Every view's pixels (all, or ``count`` of each drawn at random), in one batch."""
+    picks = [_pixels(target, count) for target in targets]
+    return _Rays(*(torch.cat([getattr(target, name)[pick] for target, pick in zip(targets, picks)])
+                   for name in ("origins", "directions", "depth", "normals")))
+
+
+def _traced_depth(model, rays: _Rays, footprint: float) -> torch.Tensor:
+    """The rays traced in one wavefront with the current code (a copy of it, without gradients)."""
     import mitsuba as mi
 
-    from sdfrender.render.differentiable import attach
     from sdfrender.render.evaluators import TorchEvaluator
     from sdfrender.render.sphere_tracer import TraceSettings, trace
     from sdfrender_model.field import ShapeField
+
+    evaluator = TorchEvaluator(ShapeField(model, 0))
+    settings = TraceSettings(normals=False).for_pixels(footprint)
+    points = [mi.Vector3f(part.T.float().numpy()) for part in (rays.origins, rays.directions)]
+    return torch.from_numpy(trace(*points, evaluator, (len(rays.depth), 1), settings).image.depth.reshape(-1).astype("float64"))
+
+
+def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tensor:
+    """The iteration's loss: the rays' images attached to the code at their traced hits, compared with the targets."""
+    from sdfrender.render.differentiable import attach
 
     index = torch.zeros(1, dtype=torch.long)
 
     def sdf(points: torch.Tensor) -> torch.Tensor:
         return model(points[None].float(), index)[0]
 
-    picks = [_pixels(target, fit.rays_per_view) for target in targets]
-    origins = torch.cat([target.origins[pick] for target, pick in zip(targets, picks)])
-    directions = torch.cat([target.directions[pick] for target, pick in zip(targets, picks)])
-    depth = torch.cat([target.depth[pick] for target, pick in zip(targets, picks)])
-    normals = torch.cat([target.normals[pick] for target, pick in zip(targets, picks)])
-    with clock("trace"):
-        evaluator = TorchEvaluator(ShapeField(model, 0))  # marches a copy of the current code
-        settings = TraceSettings(normals=False).for_pixels(targets[0].footprint)
-        rays = [mi.Vector3f(part.T.float().numpy()) for part in (origins, directions)]
-        traced = trace(*rays, evaluator, (len(depth), 1), settings).image.depth.reshape(-1)
-    with clock("attach"):
-        target_hit = depth > 0
-        view = attach(sdf, origins, directions, torch.from_numpy(traced.astype("float64")),
-                      normal_spacing=targets[0].footprint / 2, silhouette_rays=target_hit)
-        return (fit.code_regularization * model.codes.regularization(index).pow(2).sum()
-                + fit.depth_weight * depth_loss(view, depth) + fit.normal_weight * normal_loss(view, normals, target_hit)
-                + fit.silhouette_weight * silhouette_loss(view, target_hit))
+    target_hit = rays.depth > 0
+    view = attach(sdf, rays.origins, rays.directions, rays.traced, normal_spacing=footprint / 2, silhouette_rays=target_hit)
+    return (fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+            + fit.depth_weight * depth_loss(view, rays.depth) + fit.normal_weight * normal_loss(view, rays.normals, target_hit)
+            + fit.silhouette_weight * silhouette_loss(view, target_hit))
 
 
 def _pixels(target: TargetView, count: int) -> torch.Tensor:

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 TorchSDF = Callable[[torch.Tensor], torch.Tensor]  # (N, 3) points -> (N,) SDF, differentiable in its parameters
+MIN_SLOPE = 1e-3  # |grad f . d| below this is a grazing hit: no Newton step there, and the depth's gradient bounded
 
 
 @dataclass
@@ -85,9 +86,10 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
         gradient, = torch.autograd.grad(value.sum(), at_hit, retain_graph=True)
         slope = (gradient * d).sum(dim=-1)
         # a Newton step to the root where the ray meets the surface head-on enough, in the SDF's own
-        # precision, whose gradient is the hit's (the slope detached): -(df/dtheta) / (grad f . d)
-        newton = slope < -1e-3
-        t = t_traced - torch.where(newton, value, value - value.detach()) / slope
+        # precision, whose gradient is the hit's (the slope detached): -(df/dtheta) / (grad f . d); at
+        # grazing hits no step, and the slope bounded away from 0
+        newton = slope < -MIN_SLOPE
+        t = t_traced - torch.where(newton, value, value - value.detach()) / torch.where(newton, slope, -MIN_SLOPE)
         moved = o + t[:, None] * d
         if normal_spacing is None:
             moved_gradient, = torch.autograd.grad(sdf(moved).double().sum(), moved, create_graph=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import pytest
 
@@ -18,7 +19,7 @@ def spot_dataset(shipped_meshes, tmp_path_factory):
     (root / "in" / "cc0").mkdir(parents=True)
     shutil.copy(shipped_meshes / "cc0" / "spot.obj", root / "in" / "cc0" / "spot.obj")
     assert main(["prepare", str(root / "in" / "cc0"), "--out", str(root / "data"), "--samples", "2000",
-                 "--surface-samples", "2000", "--test-fraction", "0", "--quiet"]) == 0
+                 "--test-fraction", "0", "--quiet"]) == 0  # 30k surface samples: the Chamfer of the recovery test
     return root / "data"
 
 
@@ -67,3 +68,62 @@ def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
         status = main(["reconstruct", str(experiment), "--input", "views", "--split", "train", option, value, "--quiet"])
         assert status == 2 and named in capsys.readouterr().err
         assert not (experiment / "reconstructions").exists()
+
+
+def flipped_gradients(attach):
+    """``attach`` whose images keep their values and have their gradients negated."""
+    def flipped(*args, **kwargs):
+        view = attach(*args, **kwargs)
+        return replace(view, **{name: 2 * getattr(view, name).detach() - getattr(view, name)
+                                for name in ("depth", "normals", "min_sdf")})
+    return flipped
+
+
+@pytest.fixture(scope="module")
+def torus_dataset(tmp_path_factory):
+    """The shipped default's generated torus, prepared (30k surface samples: the recovery test's Chamfer)."""
+    from sdfrender.data.generated_shapes import write_generated_meshes
+
+    root = tmp_path_factory.mktemp("torus")
+    torus, = [path for path in write_generated_meshes(root / "generated") if path.stem == "torus"]
+    assert main(["prepare", str(torus), "--out", str(root / "data"), "--samples", "2000", "--test-fraction", "0", "--quiet"]) == 0
+    return root / "data"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mutation", [None, "flipped gradients", "no silhouette term"])
+def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_codes_chamfer(torus_dataset, mutation, monkeypatch):
+    """The torus's 8 fitting views, fitted from the shipped model's mean code with reconstruct's defaults, mesh
+    within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped, or
+    without the silhouette term (the only term that opens the hole: depth and normals compare pixels both
+    images hit), the fit does not."""
+    import sdfrender.render.differentiable
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.data.mesh_loading import TriangleMesh
+    from sdfrender.eval.evaluate import mesh_scores
+    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
+    from sdfrender.render.backend import use_backend
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
+    from sdfrender_model.meshing import extract_mesh
+    from sdfrender_model.network import AutoDecoder
+
+    use_backend("cpu")
+    model, shape_ids, spec = load_trained(shipped_experiment())
+    dataset = DatasetLayout(torus_dataset)
+
+    def chamfer(fitted) -> float:
+        mesh = extract_mesh(ShapeField(fitted, 0).evaluate, 128)
+        if not mesh.ok:
+            return float("inf")
+        return mesh_scores(TriangleMesh(mesh.vertices.astype(float), mesh.faces), dataset.surface("generated/torus"))["chamfer_deepsdf"]
+
+    learned = chamfer(AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(shape_ids.index("generated/torus"))).eval())
+    fit = ViewFitSpec()
+    if mutation == "flipped gradients":
+        monkeypatch.setattr(sdfrender.render.differentiable, "attach", flipped_gradients(sdfrender.render.differentiable.attach))
+    elif mutation == "no silhouette term":
+        fit = replace(fit, silhouette_weight=0.0)
+    fitted, _ = fit_views(model.network, spec.training, mean_codes(model), mesh_views(dataset.mesh("generated/torus"), fit.rig), fit)
+    ratio = chamfer(fitted) / learned
+    assert ratio <= 2.0 if mutation is None else ratio > 2.0, (mutation, ratio, learned)

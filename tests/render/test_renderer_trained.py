@@ -15,11 +15,15 @@ from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render.rigs import load_rig  # noqa: E402
 from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
-from sdfrender_model.field import ShapeField  # noqa: E402
+from sdfrender_model.field import ShapeField, bf16_units  # noqa: E402
 from sdfrender_model.meshing import extract_mesh  # noqa: E402
 from tests.geometry import ray_cosines  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)
+# Where the CPU computes no bf16 natively, torch-bf16 is emulated (several times slower than fp32) and never what
+# auto chooses: there its trained-model comparisons run with `make test-slow` (the visual regression of its
+# renders stays in the default run)
+SLOW_WHERE_BF16_IS_EMULATED = pytest.mark.slow if not bf16_units() else pytest.mark.bf16_native
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +59,7 @@ def test_traced_network_matches_mitsuba_render_of_its_own_marching_cubes_mesh(sp
 
 # coopvec traces these views in about 20 s (Dr.Jit's LLVM matvec); it is compared with the torch module's values
 # and gradients in the default run (test_renderer.py), its images here in the slow one
-@pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.slow) if name == "coopvec" else name
+@pytest.mark.parametrize("name", [pytest.param(name, marks={"coopvec": pytest.mark.slow, "torch-bf16": SLOW_WHERE_BF16_IS_EMULATED}.get(name, ()))
                                   for name in EVALUATORS if name != "torch"])
 def test_every_evaluator_gives_the_same_images(renders, name):
     for reference, image in zip(renders["torch"], renders[name]):
@@ -68,6 +72,7 @@ def test_every_evaluator_gives_the_same_images(renders, name):
         assert np.percentile(normal_angles_deg(reference.normals[both], image.normals[both]), 99) < 0.5
 
 
+@SLOW_WHERE_BF16_IS_EMULATED
 def test_the_bf16_band_covers_the_bf16_error_on_points_it_did_not_measure(spot):
     import torch
 
