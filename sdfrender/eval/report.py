@@ -1,4 +1,4 @@
-"""``EXP/eval/report.html``: the evaluation of one split as a page to look at.
+"""``EXP/eval/<split>/<input>/report.html``: the evaluation of one split's reconstructions from one input as a page to look at.
 
 A summary table (mean and median of every metric, with its unit and
 direction), plots (training loss, per-shape metric distributions), one row
