@@ -115,7 +115,7 @@ def test_a_shape_without_surface_is_recorded_and_others_go_on(trained, tmp_path,
 def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(trained, tmp_path, capsys):
     experiment, samples = trained
     copy = copy_trained(experiment, tmp_path / "exp")
-    assert main(["reconstruct", str(copy), *FAST]) == 0
+    assert main(["reconstruct", str(copy), *FAST, "--iterations", "5"]) == 0  # the folders are tested, not the fit
     assert main(["reconstruct", str(copy), "--split", "train", "--input", "learned", "--resolution", "32", "--quiet"]) == 0
     sdf, learned = (ReconstructionLayout(copy, "train", name) for name in ("sdf", "learned"))
     assert all(layout.mesh(shape_id).is_file() for layout in (sdf, learned) for shape_id in samples.shape_ids)

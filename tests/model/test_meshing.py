@@ -7,6 +7,7 @@ import pytest
 
 from sdfrender.eval.mesh_metrics import largest_vertex_gap, mesh_metrics
 from sdfrender_model.meshing import extract_mesh
+from tests.markers import SLOW_WHERE_BF16_IS_EMULATED
 
 
 def sphere(radius=0.6, centre=(0.1, -0.05, 0.0)):
@@ -118,6 +119,7 @@ def test_meshing_a_field_evaluates_it_grouped_and_gives_the_same_mesh():
     assert mesh.ok and np.array_equal(mesh.faces, plain.faces) and np.abs(mesh.vertices - plain.vertices).max() < 1e-4
 
 
+@SLOW_WHERE_BF16_IS_EMULATED
 def test_bf16_meshing_gives_the_fp32_mesh_of_a_trained_model():
     """Meshing in bf16 with the values near the surface recomputed in fp32 (what reconstruct
     does) places every vertex where fp32 meshing does; bf16 alone does not."""

@@ -11,6 +11,7 @@ from sdfrender_model.encoding import PositionalEncoding
 from sdfrender_model.field import BF16_BATCH_MULTIPLE, ShapeField
 from sdfrender_model.network import AutoDecoder
 from sdfrender_model.spec import NetworkSpec, TrainingSpec, resolve_spec, shipped_spec_names
+from tests.markers import SLOW_WHERE_BF16_IS_EMULATED
 from tests.tiny_models import VARIANTS, build
 
 NEEDS_FUSED_LINEAR = pytest.mark.skipif(getattr(torch.ops.mkldnn, "_linear_pointwise", None) is None,
@@ -306,6 +307,7 @@ def test_bf16_chunks_are_padded_to_few_batch_sizes_and_padding_changes_no_value(
     assert torch.allclose(chunked[::97], one_by_one, atol=1e-2 if dtype == torch.bfloat16 else 1e-6)
 
 
+@SLOW_WHERE_BF16_IS_EMULATED
 def test_bf16_inference_does_not_round_the_points():
     """bf16 inference multiplies the encoded point in fp32 precision (sdfrender_model.encoding.finer_point):
     near the surface of the shipped trained model its error against fp32 is well below that of the

@@ -15,15 +15,12 @@ from sdfrender.render.mesh_render import mesh_scene, render_mesh  # noqa: E402
 from sdfrender.render.rigs import load_rig  # noqa: E402
 from sdfrender.render.turntable import ShapeRenderer  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
-from sdfrender_model.field import ShapeField, bf16_units  # noqa: E402
+from sdfrender_model.field import ShapeField  # noqa: E402
 from sdfrender_model.meshing import extract_mesh  # noqa: E402
 from tests.geometry import ray_cosines  # noqa: E402
+from tests.markers import SLOW_WHERE_BF16_IS_EMULATED  # noqa: E402
 
 SHAPE, FRAMES = "cc0/spot", (0, 9)
-# Where the CPU computes no bf16 natively, torch-bf16 is emulated (several times slower than fp32) and never what
-# auto chooses: there its trained-model comparisons run with `make test-slow` (the visual regression of its
-# renders stays in the default run)
-SLOW_WHERE_BF16_IS_EMULATED = pytest.mark.slow if not bf16_units() else pytest.mark.bf16_native
 
 
 @pytest.fixture(scope="module")
