@@ -96,7 +96,7 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                 with clock("step"):
-                    if torch.isfinite(loss):  # a degenerate batch (NaN) leaves the code as it was
+                    if _finite(loss, model.codes.parameters()):  # a degenerate batch leaves the code as it was
                         optimizer.step()
                 losses.append(loss.item())
                 bar.update()
@@ -106,6 +106,11 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
 
 
 FIT_PARTS = ("trace", "attach", "backward", "step")  # where a fit iteration's time goes
+
+
+def _finite(loss: torch.Tensor, parameters) -> bool:
+    """Whether the loss and every gradient are finite: one NaN in a step would make the code NaN for good."""
+    return bool(torch.isfinite(loss)) and all(bool(torch.isfinite(p.grad).all()) for p in parameters if p.grad is not None)
 
 
 @dataclass

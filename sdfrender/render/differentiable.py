@@ -96,7 +96,9 @@ def attach(sdf: TorchSDF, origins: torch.Tensor, directions: torch.Tensor, hit_d
         else:
             moved_gradient = _central_differences(sdf, moved, normal_spacing)
         depth = depth.index_put((hit,), t)
-        normals = normals.index_put((hit,), moved_gradient / moved_gradient.norm(dim=-1, keepdim=True))
+        # (a zero gradient, as at a ReLU network's flat spots, gives a zero normal rather than NaN, whose
+        # backward pass would put NaN into every parameter's gradient even where the loss leaves it out)
+        normals = normals.index_put((hit,), moved_gradient / moved_gradient.norm(dim=-1, keepdim=True).clamp(min=1e-12))
         min_sdf = min_sdf.index_put((hit,), value)
     missed = ~hit if silhouette_rays is None else ~hit & silhouette_rays
     if missed.any():
