@@ -91,12 +91,12 @@ def torus_dataset(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mutation", [None, "flipped gradients", "no silhouette term"])
+@pytest.mark.parametrize("mutation", [None, "flipped gradients"])
 def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_codes_chamfer(torus_dataset, mutation, monkeypatch):
     """The torus's 8 fitting views, fitted from the shipped model's mean code with reconstruct's defaults, mesh
-    within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped, or
-    without the silhouette term (the only term that opens the hole: depth and normals compare pixels both
-    images hit), the fit does not."""
+    within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped the
+    fit does not. (Without the silhouette term it still does, 1.13x: its own test is
+    tests/render/test_differentiable.py's, which grows a too-small sphere and shrinks a too-large one.)"""
     import sdfrender.render.differentiable
     from sdfrender.data.dataset_layout import DatasetLayout
     from sdfrender.data.mesh_loading import TriangleMesh
@@ -122,8 +122,6 @@ def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_code
     fit = ViewFitSpec()
     if mutation == "flipped gradients":
         monkeypatch.setattr(sdfrender.render.differentiable, "attach", flipped_gradients(sdfrender.render.differentiable.attach))
-    elif mutation == "no silhouette term":
-        fit = replace(fit, silhouette_weight=0.0)
     fitted, _ = fit_views(model.network, spec.training, mean_codes(model), mesh_views(dataset.mesh("generated/torus"), fit.rig), fit)
     ratio = chamfer(fitted) / learned
     assert ratio <= 2.0 if mutation is None else ratio > 2.0, (mutation, ratio, learned)
