@@ -132,17 +132,23 @@ def _draw(targets: list[TargetView], count: int) -> _Rays:
 
 
 def _traced_depth(model, rays: _Rays, footprint: float) -> torch.Tensor:
-    """The rays traced in one wavefront with the current code (a copy of it, without gradients)."""
+    """The rays traced in one wavefront with the current code (no normals: the fit attaches its own)."""
+    from sdfrender.render.sphere_tracer import TraceSettings
+
+    image = _trace_code(model, rays.origins, rays.directions, (len(rays.depth), 1), TraceSettings(normals=False).for_pixels(footprint))
+    return torch.from_numpy(image.depth.reshape(-1).astype("float64"))
+
+
+def _trace_code(model, origins: torch.Tensor, directions: torch.Tensor, resolution: tuple[int, int], settings):
+    """The :class:`~sdfrender.render.depth_normals.DepthNormals` of rays (N, 3) traced with a copy of the code, without gradients."""
     import mitsuba as mi
 
     from sdfrender.render.evaluators import TorchEvaluator
-    from sdfrender.render.sphere_tracer import TraceSettings, trace
+    from sdfrender.render.sphere_tracer import trace
     from sdfrender_model.field import ShapeField
 
-    evaluator = TorchEvaluator(ShapeField(model, 0))
-    settings = TraceSettings(normals=False).for_pixels(footprint)
-    points = [mi.Vector3f(part.T.float().numpy()) for part in (rays.origins, rays.directions)]
-    return torch.from_numpy(trace(*points, evaluator, (len(rays.depth), 1), settings).image.depth.reshape(-1).astype("float64"))
+    points = [mi.Vector3f(part.T.float().numpy()) for part in (origins, directions)]
+    return trace(*points, TorchEvaluator(ShapeField(model, 0)), resolution, settings).image
 
 
 def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tensor:
@@ -185,20 +191,15 @@ class _PartClock:
 def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
     """Per target view, its (target, fitted) :class:`~sdfrender.render.depth_normals.DepthNormals`: the
     fitted code traced through every pixel of the view."""
-    import mitsuba as mi
     import numpy as np
 
     from sdfrender.render.depth_normals import DepthNormals
-    from sdfrender.render.evaluators import TorchEvaluator
-    from sdfrender.render.sphere_tracer import TraceSettings, trace
-    from sdfrender_model.field import ShapeField
+    from sdfrender.render.sphere_tracer import TraceSettings
 
-    evaluator = TorchEvaluator(ShapeField(model, 0))
     pairs = []
     for target in targets:
         width, height = target.resolution
-        rays = [mi.Vector3f(part.T.float().numpy()) for part in (target.origins, target.directions)]
-        fitted = trace(*rays, evaluator, (width, height), TraceSettings().for_pixels(target.footprint)).image
+        fitted = _trace_code(model, target.origins, target.directions, (width, height), TraceSettings().for_pixels(target.footprint))
         normals = np.nan_to_num(target.normals.numpy()).reshape(height, width, 3).astype(np.float32)
         pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), fitted))
     return pairs
