@@ -1,4 +1,4 @@
-"""What every command shares: exit statuses, one-line usage errors, the --evaluator option."""
+"""What every command shares: exit statuses, one-line usage errors, the --evaluator and --input options."""
 
 from __future__ import annotations
 
@@ -27,14 +27,24 @@ def evaluator_option() -> dict:
     return dict(choices=(AUTO, *EVALUATORS), type=resolve_evaluator)
 
 
+def input_option(what: str) -> dict:
+    """``add_argument`` keywords of --input of evaluate and compare: a reconstruction input, tag included."""
+    from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS, input_problem
+    from sdfrender.utils.option_types import checked_text
+
+    return dict(type=checked_text(input_problem, "input"), metavar="INPUT",
+                help=f"{what}: {', '.join(RECONSTRUCTION_INPUTS)}, or one of them with the tag it was reconstructed "
+                "under (e.g. views-1view)")
+
+
 def report_reconstruction(experiment: Path, split: str, manifest: dict) -> int:
     """Print what a reconstruction of ``split`` did; return its exit status."""
-    from sdfrender.experiment.layout import ReconstructionLayout
+    from sdfrender.experiment.layout import ReconstructionLayout, input_name
 
     failed = [record["error"] for record in manifest["shapes"].values() if record["status"] != "ok"]
-    source = manifest["settings"]["input"]
-    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {split!r} from {source}, {len(failed)} failed; "
-          f"in {ReconstructionLayout(Path(experiment), split, source).root}")
+    input = input_name(manifest["settings"]["input"], manifest["settings"].get("tag", ""))
+    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {split!r} from {input}, {len(failed)} failed; "
+          f"in {ReconstructionLayout(Path(experiment), split, input).root}")
     for error in failed:
         print(f"  failed: {error}", file=sys.stderr)
     return EXIT_FAILURES if failed else EXIT_OK

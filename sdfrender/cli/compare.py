@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_OK
+from sdfrender.cli.common import EXIT_OK, input_option
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS
 
 
 def add_parser(commands) -> None:
@@ -20,8 +19,7 @@ def add_parser(commands) -> None:
     comparer.add_argument("experiments", type=Path, nargs="+", help="evaluated experiment folders")
     comparer.add_argument("--split", default="test", type=split_name_argument,
                           help="the split all of them were evaluated on (default: test)")
-    comparer.add_argument("--input", choices=RECONSTRUCTION_INPUTS,
-                          help="only the evaluations of this input (default: every input evaluated)")
+    comparer.add_argument("--input", **input_option("only the evaluations of this input (default: every input evaluated)"))
     comparer.add_argument("--out", type=Path, default=Path("compare"), help="output folder (default: compare)")
     comparer.set_defaults(run=run)
 

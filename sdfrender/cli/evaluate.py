@@ -6,9 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, report_reconstruction
+from sdfrender.cli.common import (
+    EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, input_option, report_reconstruction,
+)
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS, ExperimentLayout
+from sdfrender.experiment.layout import ExperimentLayout
 from sdfrender.render.turntable import DEFAULT_EVALUATOR
 
 
@@ -25,9 +27,8 @@ def add_parser(commands) -> None:
     evaluator.add_argument("experiment", type=Path, help="experiment folder with reconstructions")
     evaluator.add_argument("--split", default="test", type=split_name_argument,
                            help="split of the dataset whose reconstructions to evaluate (default: test)")
-    evaluator.add_argument("--input", choices=RECONSTRUCTION_INPUTS,
-                           help="the reconstructions to score, by what their codes were fitted to (default: the only "
-                           "input the split has reconstructions from)")
+    evaluator.add_argument("--input", **input_option("the reconstructions to score, by what their codes were fitted to "
+                                                     "(default: the only input the split has reconstructions from)"))
     evaluator.add_argument("--data", type=Path, help="dataset folder (default: the one the experiment was trained on)")
     evaluator.add_argument("--no-images", action="store_true", help="mesh metrics only: no renders, no image metrics")
     evaluator.add_argument("--evaluator", **evaluator_option(), default=DEFAULT_EVALUATOR,

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.view_fitting import ViewFitSpec, schedule_levels
+from sdfrender.experiment.layout import tag_problem
+from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, schedule_levels
 from sdfrender.utils.option_types import checked_text, integer, number
 from sdfrender_model.fitting import FitSpec
 
@@ -45,6 +46,9 @@ def add_parser(commands) -> None:
                         default=",".join(f"{size}:{count}" for size, count in zip(view_defaults.levels, view_defaults.iterations)),
                         help="--input views: image size:iterations per level, coarse to fine "
                         f"(default: {','.join(f'{size}:{count}' for size, count in zip(view_defaults.levels, view_defaults.iterations))})")
+    fitter.add_argument("--losses", type=checked_text(_losses_problem, "losses"), default=",".join(LOSS_TERMS),
+                        help="--input views: the image terms fitted, comma-separated, of depth, normal and silhouette; "
+                        f"the others are left out (default: {','.join(LOSS_TERMS)})")
     fitter.add_argument("--iterations", type=integer(minimum=1), default=fit_defaults.iterations,
                         help=f"Adam iterations, at least 1; lr drops 10x half-way (default: {fit_defaults.iterations})")
     fitter.add_argument("--samples", type=integer(minimum=2, multiple_of=2), default=fit_defaults.samples,
@@ -58,8 +62,19 @@ def add_parser(commands) -> None:
                         help="marching-cubes cells per axis: a multiple of 4 in [8, 2048] (coarse-to-fine meshing refines "
                         f"blocks of 2 cells found in blocks of 4 and 8) (default: {RECONSTRUCT_RESOLUTION})")
     fitter.add_argument("--original-frame", action="store_true", help="also write meshes in each input mesh's frame")
+    fitter.add_argument("--tag", type=checked_text(tag_problem, "tag"),
+                        help="write to EXP/reconstructions/<split>/<input>-<TAG>/ instead, so fits of one input with other "
+                        "settings sit beside it (e.g. --input views --views 1 --tag 1view; evaluate and compare then take "
+                        "--input views-1view): lower-case letters, digits, '_' and '.'")
     fitter.add_argument("--quiet", action="store_true", help="no progress bar")
     fitter.set_defaults(run=run)
+
+
+def _losses_problem(text) -> str | None:
+    terms = text.split(",")
+    if not terms or any(term not in LOSS_TERMS for term in terms) or len(set(terms)) != len(terms):
+        return f"one or more of {', '.join(LOSS_TERMS)}, comma-separated, each once"
+    return None
 
 
 def _schedule_problem(text) -> str | None:
@@ -83,10 +98,10 @@ def run(args: argparse.Namespace) -> int:
         levels = schedule_levels(args.schedule)
         fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                           rig=args.rig, images=str(args.images.resolve()) if args.images else "", views=args.views or 0,
-                          rays_per_view=args.rays_per_view)
+                          rays_per_view=args.rays_per_view).with_losses(set(args.losses.split(",")))
     else:
         fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
                       precision=precision)
     manifest = reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit,
-                           args.original_frame, progress=not args.quiet)
+                           args.original_frame, progress=not args.quiet, tag=args.tag or "")
     return report_reconstruction(args.experiment, args.split, manifest)

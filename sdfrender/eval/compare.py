@@ -1,7 +1,7 @@
 """``sdfrender compare EXP...``: the ablation table of the AttentionSDF paper (its Table 2) over evaluated experiments.
 
 One row per experiment and input (what its codes were fitted to: sdf, views,
-...), named by its spec's variant (DeepSDF, each attention form, attention +
+..., with the tag it was reconstructed under: views-1view), named by its spec's variant (DeepSDF, each attention form, attention +
 PE, local + attention + PE, the one-token baseline) and ordered as in the
 paper; columns: chamfer_deepsdf mean and median, the other mesh metrics'
 means and the image metrics' means, from each experiment's
@@ -24,7 +24,7 @@ from pathlib import Path
 
 from sdfrender.eval.metric_info import METRICS
 from sdfrender.eval.svg_plots import bar_chart
-from sdfrender.experiment.layout import RECONSTRUCTION_INPUTS, ExperimentLayout
+from sdfrender.experiment.layout import ExperimentLayout, input_order
 from sdfrender.utils.atomic_io import atomic_open
 
 ATTENTION_NAMES = {"self": "self-attention", "cross_coords": "cross-attention, coordinates as query",
@@ -73,7 +73,7 @@ def variant_name(network) -> str:
 
 def _order(row: Row) -> tuple:
     base = next((index for index, name in enumerate(ROW_ORDER) if row.variant == name), len(ROW_ORDER))
-    return (row.variant.count("+"), base, row.variant, str(row.experiment), RECONSTRUCTION_INPUTS.index(row.input))
+    return (row.variant.count("+"), base, row.variant, str(row.experiment), input_order(row.input))
 
 
 def read_rows(experiment: Path, split: str, input: str | None = None) -> list[Row]:

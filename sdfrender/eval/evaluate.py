@@ -60,7 +60,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
             raise TypeError
     except (OSError, ValueError, KeyError, TypeError):
         raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
-    if images and input == "views" and rig == _fitting_rig(manifest):
+    if images and layout.kind == "views" and rig == _fitting_rig(manifest):
         raise ReconstructError(f"{layout.manifest}: the codes were fitted to rig {rig!r}; image metrics over the views "
                                "a fit saw would flatter it: pass another --rig (default: evaluation)")
     dataset = experiment_dataset(experiment, data)

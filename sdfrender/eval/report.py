@@ -24,7 +24,7 @@ from urllib.parse import quote
 
 from sdfrender.eval.metric_info import METRICS
 from sdfrender.eval.svg_plots import line_chart, strip_chart
-from sdfrender.experiment.layout import INPUT_DESCRIPTIONS, EvaluationLayout, ExperimentLayout
+from sdfrender.experiment.layout import EvaluationLayout, ExperimentLayout, input_description, input_kind
 from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
 from sdfrender.utils.atomic_io import atomic_open
 
@@ -111,7 +111,7 @@ def _header(experiment: Path, metrics: dict) -> str:
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return (f"<h1>sdfrender evaluation: {escape(experiment.name)}</h1>"
             f"<p class=\"note\">split <b>{escape(metrics['split'])}</b>, codes fitted to <b>{escape(metrics.get('input', 'sdf'))}</b>"
-            f" ({escape(INPUT_DESCRIPTIONS.get(metrics.get('input', 'sdf'), ''))}): {metrics['shapes_ok']} shapes evaluated, "
+            f" ({escape(input_description(metrics.get('input', 'sdf')))}): {metrics['shapes_ok']} shapes evaluated, "
             f"{metrics['shapes_failed']} failed. Experiment folder <code>{escape(str(experiment))}</code>; written {stamp}. "
             "Numbers are in <code>metrics.json</code> and <code>metrics.csv</code> beside this page."
             + _image_provenance(metrics) + "</p>" + _import_notes(experiment))
@@ -158,7 +158,7 @@ def _plots(experiment: Path, metrics: dict, fit_curves: dict[str, list[float]]) 
         charts.append(line_chart(loss, "training loss (clamped L1 + code regularization)", "epoch",
                                  "loss (log scale)", log_y=True))
     if fit_curves:
-        what = FIT_LOSSES.get(metrics.get("input"), "fit loss")
+        what = FIT_LOSSES.get(input_kind(metrics.get("input", "sdf")), "fit loss")
         charts.append(line_chart({shape_id: _thinned(losses) for shape_id, losses in fit_curves.items()},
                                  f"{what} per iteration, one line per shape", "iteration", "loss (log scale)", log_y=True))
     shapes = {shape_id: entry for shape_id, entry in metrics["shapes"].items() if entry["status"] == "ok"}

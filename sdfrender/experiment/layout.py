@@ -8,8 +8,9 @@
     EXP/dataset.json                   the dataset it was trained on: {"data": <folder>, "split": <name>}
     EXP/import.json                    where an imported experiment came from (sdfrender.experiment.peer_experiments)
     EXP/reconstructions/<split>/<input>/  codes/, meshes/, meshes_original/, reconstruct.json; <input> is
-                                          what the codes were fitted to (RECONSTRUCTION_INPUTS), so
-                                          reconstructions of one split from different inputs sit side by side
+                                          what the codes were fitted to (RECONSTRUCTION_INPUTS), optionally
+                                          with a tag (``views-1view``: reconstruct --tag), so reconstructions
+                                          of one split from different inputs or settings sit side by side
     EXP/renders/<class>/<id>/<rig>/       sdfrender render
     EXP/eval/<split>/<input>/             metrics.json, metrics.csv, report.html, renders/<class>/<id>/
     EXP/regress/                       references/<class>/<id>/, changes/<class>/<id>/
@@ -21,6 +22,7 @@ and :func:`~sdfrender.data.splits.check_split_name`, so none leaves the folder.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,11 +47,69 @@ class ReconstructError(RuntimeError):
     """A problem with the whole run, with a one-line message."""
 
 
+TAG_PATTERN = re.compile(r"[a-z0-9][a-z0-9_.]{0,39}")
+
+
+def tag_problem(tag: str) -> str | None:
+    """Why ``tag`` cannot follow an input in a folder name, or None where it can."""
+    if not TAG_PATTERN.fullmatch(tag):
+        return "lower-case letters, digits, '_' and '.', starting with a letter or digit, at most 40 characters"
+    return None
+
+
+def input_problem(input: str) -> str | None:
+    """Why ``input`` names no reconstruction input (one of :data:`RECONSTRUCTION_INPUTS`, or one of them,
+    '-' and a tag), or None where it names one."""
+    kind, dash, tag = input.partition("-")
+    if kind not in RECONSTRUCTION_INPUTS or (dash and tag_problem(tag)):
+        return f"one of {', '.join(RECONSTRUCTION_INPUTS)}, or one of them, '-' and a tag of lower-case letters, digits, '_' and '.'"
+    return None
+
+
+def check_tag(tag: str) -> str:
+    if tag_problem(tag):
+        raise ValueError(f"bad reconstruction tag {tag!r}: {tag_problem(tag)}")
+    return tag
+
+
 def check_input(input: str) -> str:
-    """``input`` where it is one of :data:`RECONSTRUCTION_INPUTS` (it names a folder)."""
-    if input not in RECONSTRUCTION_INPUTS:
-        raise ValueError(f"unknown reconstruction input {input!r}; one of {', '.join(RECONSTRUCTION_INPUTS)}")
+    """``input`` where it names a reconstruction input (it names a folder)."""
+    if input_problem(input):
+        raise ValueError(f"unknown reconstruction input {input!r}: {input_problem(input)}")
     return input
+
+
+def input_name(kind: str, tag: str = "") -> str:
+    """The folder name of reconstructions fitted to ``kind`` (one of :data:`RECONSTRUCTION_INPUTS`) under ``tag``."""
+    check_input(kind)
+    return f"{kind}-{check_tag(tag)}" if tag else kind
+
+
+def input_kind(input: str) -> str:
+    """What the codes of reconstruction ``input`` (``kind`` or ``kind-tag``) were fitted to."""
+    return input.partition("-")[0]
+
+
+def input_description(input: str) -> str:
+    """What reconstruction ``input``'s codes were fitted to, in words."""
+    kind, _, tag = input.partition("-")
+    return INPUT_DESCRIPTIONS[kind] + (f" (tag {tag})" if tag else "")
+
+
+def input_order(input: str) -> tuple[int, str]:
+    """Sorts inputs as :data:`RECONSTRUCTION_INPUTS`, a kind's tags after it by name."""
+    return RECONSTRUCTION_INPUTS.index(input_kind(input)), input
+
+
+def _inputs_with(folder: Path, file_name: str) -> list[str]:
+    """The input folders of ``folder`` that hold ``file_name``, in :func:`input_order`."""
+    if not folder.is_dir():
+        return []
+    names = []
+    for child in folder.iterdir():
+        if not input_problem(child.name) and (child / file_name).is_file():
+            names.append(child.name)
+    return sorted(names, key=input_order)
 
 
 @dataclass(frozen=True)
@@ -62,6 +122,11 @@ class ReconstructionLayout:
 
     def __post_init__(self):
         check_input(self.input)
+
+    @property
+    def kind(self) -> str:
+        """What the codes were fitted to (the input without its tag)."""
+        return input_kind(self.input)
 
     @property
     def root(self) -> Path:
@@ -94,7 +159,7 @@ def reconstructed_inputs(experiment: Path, split: str) -> list[str]:
         raise ReconstructError(f"{split_folder}: reconstructions in the layout without input folders; move its codes/, "
                                f"meshes/, meshes_original/ and reconstruct.json into {split_folder}/<input>/ (the "
                                "input its reconstruct.json names under settings)")
-    return [name for name in RECONSTRUCTION_INPUTS if ReconstructionLayout(Path(experiment), split, name).manifest.is_file()]
+    return _inputs_with(split_folder, "reconstruct.json")
 
 
 def chosen_input(experiment: Path, split: str, input: str | None) -> str:
@@ -183,7 +248,7 @@ class ExperimentLayout:
 
     def evaluations(self, split: str) -> list[EvaluationLayout]:
         """The evaluations of ``split`` that have a metrics.json, one per input."""
-        return [layout for layout in (self.evaluation(split, name) for name in RECONSTRUCTION_INPUTS) if layout.metrics.is_file()]
+        return [self.evaluation(split, name) for name in _inputs_with(self.root / "eval" / check_split_name(split), "metrics.json")]
 
     def renders(self, shape_id: str, rig: str) -> Path:
         return shape_path(self.root / "renders", shape_id) / rig

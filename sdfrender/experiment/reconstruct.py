@@ -1,7 +1,7 @@
 """``sdfrender reconstruct``: fit codes to the shapes of a split with the network frozen, and mesh them.
 
-Outputs, per split and input, in ``EXP/reconstructions/<split>/<input>/`` (reconstructions of a split
-from different inputs sit side by side):
+Outputs, per split and input, in ``EXP/reconstructions/<split>/<input>/`` (``<input>-<tag>/`` under a
+tag; reconstructions of a split from different inputs or settings sit side by side):
 ``codes/<class>/<id>.pt`` (the fitted codes' state and the fit's losses),
 ``meshes/<class>/<id>.ply`` (unit-sphere frame; ``--original-frame`` also
 writes ``meshes_original/`` in the mesh's input frame) and
@@ -26,14 +26,17 @@ import torch
 
 from sdfrender.data.dataset_layout import DatasetLayout
 from sdfrender.data.normalization import Normalization
-from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, experiment_dataset, reconstructed_inputs
+from sdfrender.experiment.layout import (
+    ReconstructError, ReconstructionLayout, experiment_dataset, input_name, reconstructed_inputs,
+)
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
 from sdfrender.utils.folder_lock import exclusive_folder
 
 
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
-                fit, original_frame: bool = False, progress: bool = True) -> dict:
-    """Fit and mesh every shape of ``split``; return the manifest."""
+                fit, original_frame: bool = False, progress: bool = True, tag: str = "") -> dict:
+    """Fit and mesh every shape of ``split`` to ``source`` (one of RECONSTRUCTION_INPUTS), into the input folder
+    named by ``source`` and ``tag``; return the manifest."""
     from sdfrender_model.checkpoint import load_trained
 
     trained = model, trained_ids, spec = load_trained(experiment)
@@ -53,7 +56,7 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         raise ReconstructError(f"--input learned meshes training shapes only; split {split!r} has shapes the experiment "
                                f"was not trained on, e.g. {', '.join(untrained[:3])}")
     reconstructed_inputs(experiment, split)  # refuses a split folder of the layout without input folders
-    layout = ReconstructionLayout(Path(experiment), split, source)
+    layout = ReconstructionLayout(Path(experiment), split, input_name(source, tag))
     with exclusive_folder(layout.root, "reconstruct"):
         for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
             temporary.unlink()
@@ -74,11 +77,13 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     model, trained_ids, spec = trained
     manifest = _read_manifest(layout)
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
+    if layout.input != source:
+        settings["tag"] = layout.input.partition("-")[2]
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
     precision = fit.precision if isinstance(fit, FitSpec) else default_precision()  # view fits and learned codes have none
-    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split} ({source})", unit="shape", disable=not progress, file=sys.stderr)
+    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split} ({layout.input})", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
         if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
             continue

@@ -42,6 +42,13 @@ class ViewFitSpec:
     rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
     seed: int = 0
 
+    def with_losses(self, terms: set[str]) -> "ViewFitSpec":
+        """The spec with the image terms not in ``terms`` (of :data:`LOSS_TERMS`) left out (weight 0)."""
+        return replace(self, **{f"{term}_weight": 0.0 for term in LOSS_TERMS if term not in terms})
+
+
+LOSS_TERMS = ("depth", "normal", "silhouette")  # the image terms of a view fit (reconstruct --losses)
+
 
 @dataclass
 class TargetView:
@@ -161,10 +168,16 @@ def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tenso
         return model(points[None].float(), index)[0]
 
     target_hit = rays.depth > 0
-    view = attach(sdf, rays.origins, rays.directions, rays.traced, normal_spacing=footprint / 2, silhouette_rays=target_hit)
-    return (fit.code_regularization * model.codes.regularization(index).pow(2).sum()
-            + fit.depth_weight * depth_loss(view, rays.depth) + fit.normal_weight * normal_loss(view, rays.normals, target_hit)
-            + fit.silhouette_weight * silhouette_loss(view, target_hit))
+    # a term left out (weight 0) costs nothing: no silhouette rays are marched for it
+    view = attach(sdf, rays.origins, rays.directions, rays.traced, normal_spacing=footprint / 2,
+                  silhouette_rays=target_hit if fit.silhouette_weight else torch.zeros_like(target_hit))
+    loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+    for weight, term in ((fit.depth_weight, lambda: depth_loss(view, rays.depth)),
+                         (fit.normal_weight, lambda: normal_loss(view, rays.normals, target_hit)),
+                         (fit.silhouette_weight, lambda: silhouette_loss(view, target_hit))):
+        if weight:
+            loss = loss + weight * term()
+    return loss
 
 
 def _pixels(target: TargetView, count: int) -> torch.Tensor:

@@ -61,11 +61,12 @@ def test_compare_names_the_experiment_that_is_not_ready(tmp_path, capsys):
 
 def test_evaluations_of_one_split_from_different_inputs_are_rows_side_by_side(tmp_path):
     experiment = evaluated(tmp_path, "deepsdf-cpu", 4.0)
+    evaluated(tmp_path, "deepsdf-cpu", 9.0, input="views-1view")  # the same input under a tag: its own row, after it
     evaluated(tmp_path, "deepsdf-cpu", 6.0, input="views")
     out = tmp_path / "compare"
     assert main(["compare", str(experiment), "--out", str(out)]) == 0
     rows = list(csv.DictReader((out / "compare.csv").open()))
-    assert [(row["input"], row["chamfer_deepsdf_mean"]) for row in rows] == [("sdf", "4.0"), ("views", "6.0")]
+    assert [(row["input"], row["chamfer_deepsdf_mean"]) for row in rows] == [("sdf", "4.0"), ("views", "6.0"), ("views-1view", "9.0")]
     assert "(views)" in (out / "chamfer.svg").read_text()
     assert main(["compare", str(experiment), "--input", "views", "--out", str(out)]) == 0
     assert [row["input"] for row in csv.DictReader((out / "compare.csv").open())] == ["views"]

@@ -117,20 +117,40 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
     copy = copy_trained(experiment, tmp_path / "exp")
     assert main(["reconstruct", str(copy), *FAST, "--iterations", "5"]) == 0  # the folders are tested, not the fit
     assert main(["reconstruct", str(copy), "--split", "train", "--input", "learned", "--resolution", "32", "--quiet"]) == 0
-    sdf, learned = (ReconstructionLayout(copy, "train", name) for name in ("sdf", "learned"))
-    assert all(layout.mesh(shape_id).is_file() for layout in (sdf, learned) for shape_id in samples.shape_ids)
+    # the same input with other settings, under a tag
+    assert main(["reconstruct", str(copy), *FAST, "--iterations", "3", "--tag", "short"]) == 0
+    names = ("sdf", "learned", "sdf-short")
+    sdf, learned, short = (ReconstructionLayout(copy, "train", name) for name in names)
+    assert all(layout.mesh(shape_id).is_file() for layout in (sdf, learned, short) for shape_id in samples.shape_ids)
     assert json.loads(sdf.manifest.read_text())["settings"]["input"] == "sdf"
     assert json.loads(learned.manifest.read_text())["settings"]["input"] == "learned"
+    assert {key: json.loads(short.manifest.read_text())["settings"][key] for key in ("input", "tag")} == {"input": "sdf", "tag": "short"}
+    assert json.loads(short.manifest.read_text())["settings"]["fit"]["iterations"] == 3
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2  # which one?
-    assert "split 'train' has reconstructions from sdf, learned; pass --input" in capsys.readouterr().err
-    for name in ("sdf", "learned"):
+    assert "split 'train' has reconstructions from sdf, sdf-short, learned; pass --input" in capsys.readouterr().err
+    for name in names:
         assert main(["evaluate", str(copy), "--split", "train", "--input", name, "--no-images", "--quiet"]) == 0
         assert json.loads(EvaluationLayout(copy, "train", name).metrics.read_text())["input"] == name
     learned_page = EvaluationLayout(copy, "train", "learned").report.read_text()
     assert "codes fitted to <b>learned</b>" in learned_page and "per iteration" not in learned_page  # nothing fitted
     assert "fit loss (clamped L1 + code regularization) per iteration" in EvaluationLayout(copy, "train", "sdf").report.read_text()
+    assert "the dataset&#x27;s SDF samples (tag short)" in EvaluationLayout(copy, "train", "sdf-short").report.read_text()
     assert main(["compare", str(copy), "--split", "train", "--out", str(tmp_path / "compare")]) == 0
-    assert [row["input"] for row in csv.DictReader((tmp_path / "compare" / "compare.csv").open())] == ["sdf", "learned"]
+    assert [row["input"] for row in csv.DictReader((tmp_path / "compare" / "compare.csv").open())] == ["sdf", "sdf-short", "learned"]
+    assert main(["compare", str(copy), "--split", "train", "--input", "sdf-short", "--out", str(tmp_path / "short")]) == 0
+    assert [row["input"] for row in csv.DictReader((tmp_path / "short" / "compare.csv").open())] == ["sdf-short"]
+
+
+@pytest.mark.parametrize("command", [["reconstruct", "--tag", "../up"], ["reconstruct", "--tag", "Views"], ["reconstruct", "--tag", ""],
+                                     ["evaluate", "--input", "views-"], ["evaluate", "--input", "meshes"],
+                                     ["compare", "--input", "sdf-a/b"]])
+def test_bad_tags_and_inputs_are_refused_in_one_line(trained, tmp_path, command, capsys):
+    experiment, _ = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    assert main([command[0], str(copy), *command[1:]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and ("tag" in err or "input" in err), err
+    assert not (copy / "reconstructions").exists() and not (copy / "eval").exists()
 
 
 def test_reconstructions_in_the_layout_without_input_folders_are_named_with_what_to_move(trained, tmp_path, capsys):

@@ -58,13 +58,20 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     page = (evaluation / "report.html").read_text()
     assert "fit: target depth" in page and "fitting_views/000_depth_error.png" in page
     assert "fit loss (depth, normal and silhouette terms + code regularization) per iteration" in page
+    # the depth term alone, under a tag beside it: the same first rays (one seed) give a smaller first loss
+    assert main([*arguments, "--losses", "depth", "--tag", "depth"]) == 0
+    depth_only = json.loads((experiment / "reconstructions" / "train" / "views-depth" / "reconstruct.json").read_text())
+    weights = {name: depth_only["settings"]["fit"][f"{name}_weight"] for name in ("depth", "normal", "silhouette")}
+    assert weights == {"depth": 10.0, "normal": 0.0, "silhouette": 0.0} and depth_only["settings"]["tag"] == "depth"
+    assert depth_only["shapes"]["cc0/spot"]["fit_losses"]["first"] < summary["first"]
 
 
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
     experiment = tmp_path / "exp"
     install_shipped(experiment)
     for option, value, named in (("--rig", "no-such-rig", "no-such-rig"), ("--schedule", "16:0", "--schedule"),
-                                 ("--views", "0", "--views")):
+                                 ("--views", "0", "--views"), ("--losses", "depth,color", "--losses"),
+                                 ("--losses", "depth,depth", "--losses")):
         status = main(["reconstruct", str(experiment), "--input", "views", "--split", "train", option, value, "--quiet"])
         assert status == 2 and named in capsys.readouterr().err
         assert not (experiment / "reconstructions").exists()
