@@ -7,7 +7,13 @@ paper; columns: chamfer_deepsdf mean and median, the other mesh metrics'
 means and the image metrics' means, from each experiment's
 ``EXP/eval/<split>/<input>/metrics.json`` of the same split. Writes ``compare.md``,
 ``compare.csv``, ``compare.html`` (table and bar plots) and ``chamfer.svg``
-into OUT, each atomically. The best value of each column is marked.
+into OUT, each atomically. Every mean and median has its 95% bootstrap
+interval over the shapes; every row but the baseline (``--baseline EXP``,
+default the first row: DeepSDF where it is there) has, per metric, the mean
+paired per-shape difference from the baseline with its interval and a
+Wilcoxon signed-rank p-value (:mod:`sdfrender.eval.statistics`). A column's
+best value is bold only where a paired test finds it better than every
+other row's (p < 0.05).
 Experiments are compared only when they were evaluated on the same dataset
 (the one each was trained on, ``EXP/dataset.json``) and, for image metrics,
 over the same rig.
@@ -18,11 +24,13 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from html import escape
 from pathlib import Path
 
 from sdfrender.eval.metric_info import METRICS
+from sdfrender.eval.statistics import RESAMPLES, SEED, SIGNIFICANCE, PairedDifference, bootstrap_interval, paired_difference
 from sdfrender.eval.svg_plots import bar_chart
 from sdfrender.experiment.layout import ExperimentLayout, input_order
 from sdfrender.utils.atomic_io import atomic_open
@@ -57,6 +65,15 @@ class Row:
     values: dict[tuple[str, str], float | None]
     dataset: str | None = None  # the dataset folder it was trained on, where recorded
     rig: str | None = None      # the rig of its image metrics, where it has them
+    per_shape: dict[str, dict[str, float]] = field(default_factory=dict)  # metric -> shape id -> value (ok shapes)
+
+    def interval(self, column: tuple[str, str]) -> tuple[float, float] | None:
+        """The 95% bootstrap interval of a column's statistic over the row's shapes."""
+        name, statistic = column
+        return bootstrap_interval(list(self.per_shape.get(name, {}).values()), statistic)
+
+
+PAIRED_METRICS = tuple(dict.fromkeys(name for name, _ in COLUMNS))  # each metric once, paired against the baseline
 
 
 def variant_name(network) -> str:
@@ -100,8 +117,18 @@ def read_rows(experiment: Path, split: str, input: str | None = None) -> list[Ro
                                f"--input {evaluation.input}' again") from None
         values = {(name, statistic): metrics["summary"].get(name, {}).get(statistic) for name, statistic in COLUMNS}
         rows.append(Row(variant_name(spec.network), experiment, evaluation.input, metrics["shapes_ok"], metrics["shapes_failed"],
-                        spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig")))
+                        spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig"),
+                        _per_shape(metrics)))
     return rows
+
+
+def _per_shape(metrics: dict) -> dict[str, dict[str, float]]:
+    """Each metric's finite value per evaluated shape of a metrics.json document."""
+    shapes = metrics.get("shapes") if isinstance(metrics.get("shapes"), dict) else {}
+    return {name: {shape_id: float(entry[name]) for shape_id, entry in shapes.items()
+                   if isinstance(entry, dict) and entry.get("status") == "ok" and isinstance(entry.get(name), (int, float))
+                   and math.isfinite(entry[name])}
+            for name in PAIRED_METRICS}
 
 
 def _trained_on(experiment: Path) -> str | None:
@@ -124,25 +151,154 @@ def _check_comparable(rows: list[Row]) -> None:
                                f"dataset, evaluated over one rig")
 
 
-def compare(experiments: list[Path], split: str, out: Path, input: str | None = None) -> list[Row]:
+def compare(experiments: list[Path], split: str, out: Path, input: str | None = None, baseline: Path | None = None) -> list[Row]:
+    """The table of ``experiments``' evaluations of ``split`` (only ``input``'s, where given), paired against
+    the first row of ``baseline`` (default: the table's first row), written into ``out``."""
     rows = sorted((row for experiment in experiments for row in read_rows(experiment, split, input)), key=_order)
     _check_comparable(rows)
+    table = Table(rows, _baseline(rows, baseline), split)
     out = Path(out)
-    best = _best(rows)
-    for name, text in (("compare.md", _markdown(rows, best, split)), ("compare.csv", _csv(rows)),
-                       ("compare.html", _html(rows, best, split)), ("chamfer.svg", _chamfer_chart(rows))):
+    for name, text in (("compare.md", table.markdown()), ("compare.csv", table.csv()),
+                       ("compare.html", table.html()), ("chamfer.svg", _chamfer_chart(rows))):
         with atomic_open(out / name, "w") as handle:
             handle.write(text)
     return rows
 
 
-def _best(rows: list[Row]) -> dict[tuple[str, str], float]:
-    best = {}
-    for column in COLUMNS:
-        values = [row.values[column] for row in rows if row.values[column] is not None]
-        if values:
-            best[column] = max(values) if METRICS[column[0]].higher_is_better else min(values)
-    return best
+def _baseline(rows: list[Row], experiment: Path | None) -> Row:
+    if experiment is None:
+        return rows[0]
+    match = [row for row in rows if row.experiment.resolve() == Path(experiment).resolve()]
+    if not match:
+        raise CompareError(f"{experiment}: --baseline is none of the experiments compared")
+    return match[0]
+
+
+class Table:
+    """The rows of one comparison, their best values, and each row paired against the baseline."""
+
+    def __init__(self, rows: list[Row], baseline: Row, split: str):
+        self.rows, self.baseline, self.split = rows, baseline, split
+        self.paired = {id(row): {name: paired_difference(row.per_shape[name], baseline.per_shape[name]) for name in PAIRED_METRICS}
+                       for row in rows if row is not baseline}
+        self.bold = {column: self._significantly_best(column) for column in COLUMNS}
+
+    def _significantly_best(self, column: tuple[str, str]) -> Row | None:
+        """The row with the column's best value, where a paired test finds it better than every other row."""
+        name = column[0]
+        rows = [row for row in self.rows if row.values[column] is not None]
+        if len(rows) < 2:
+            return None
+        higher = METRICS[name].higher_is_better
+        best = (max if higher else min)(rows, key=lambda row: row.values[column])
+        for other in rows:
+            if other is best:
+                continue
+            difference = paired_difference(best.per_shape[name], other.per_shape[name])
+            if difference is None or not difference.significant or (difference.mean > 0) != higher:
+                return None
+        return best
+
+    def cell(self, row: Row, column: tuple[str, str], bold: tuple[str, str]) -> str:
+        value = row.values[column]
+        if value is None:
+            return "-"
+        interval = row.interval(column)
+        text = f"{value:.4g}" + (f" [{interval[0]:.4g}, {interval[1]:.4g}]" if interval else "")
+        return f"{bold[0]}{text}{bold[1]}" if self.bold[column] is row else text
+
+    def paired_cell(self, row: Row, name: str) -> str:
+        difference = self.paired[id(row)][name]
+        if difference is None:
+            return "-"
+        interval = f" [{difference.interval[0]:+.3g}, {difference.interval[1]:+.3g}]" if difference.interval else ""
+        return f"{difference.mean:+.4g}{interval} p={difference.p_value:.2g}"
+
+    def note(self) -> str:
+        return (f"Split {self.split}. Brackets: 95% bootstrap intervals over the shapes ({RESAMPLES_NOTE}). Bold: a column's "
+                f"best value, where a paired Wilcoxon signed-rank test over the shapes both rows scored finds it better "
+                f"than every other row's (p < {SIGNIFICANCE}, uncorrected); none is bold where no row is. {_conventions_note()}")
+
+    def paired_note(self) -> str:
+        return (f"Against the baseline {_label(self.baseline)}: the mean per-shape difference, row minus baseline, over the "
+                "shapes both scored, its 95% bootstrap interval and the two-sided Wilcoxon signed-rank p-value.")
+
+    def markdown(self) -> str:
+        header = ["variant", "experiment", "input", "shapes", *(_header(column) for column in COLUMNS)]
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for row in self.rows:
+            lines.append("| " + " | ".join([row.variant, f"`{row.experiment.name}`", row.input, _shapes(row),
+                                            *(self.cell(row, column, ("**", "**")) for column in COLUMNS)]) + " |")
+        text = "\n".join(lines) + f"\n\n{self.note()}\n"
+        if self.paired:
+            header = ["variant", "experiment", "input", *(f"{name} {METRICS[name].arrow}" for name in PAIRED_METRICS)]
+            lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            for row in self.rows:
+                if row is not self.baseline:
+                    lines.append("| " + " | ".join([row.variant, f"`{row.experiment.name}`", row.input,
+                                                    *(self.paired_cell(row, name) for name in PAIRED_METRICS)]) + " |")
+            text += f"\n{self.paired_note()}\n\n" + "\n".join(lines) + "\n"
+        return text
+
+    def csv(self) -> str:
+        buffer = io.StringIO()
+        writer = csv.writer(buffer)
+        writer.writerow(["variant", "experiment", "input", "shapes_ok", "shapes_failed", "epochs", "parameters",
+                         *(f"{name}_{statistic}{part}" for name, statistic in COLUMNS for part in ("", "_low", "_high")),
+                         "baseline", *(f"{name}_diff{part}" for name in PAIRED_METRICS for part in ("", "_low", "_high", "_p"))])
+        for row in self.rows:
+            values = []
+            for column in COLUMNS:
+                interval = row.interval(column) or ("", "")
+                values += ["" if row.values[column] is None else row.values[column], *interval]
+            paired = []
+            for name in PAIRED_METRICS:
+                difference: PairedDifference | None = self.paired.get(id(row), {}).get(name)
+                paired += ["", "", "", ""] if difference is None else \
+                    [difference.mean, *(difference.interval or ("", "")), difference.p_value]
+            writer.writerow([row.variant, str(row.experiment), row.input, row.shapes_ok, row.shapes_failed, row.epochs,
+                             row.parameters, *values, _label(self.baseline), *paired])
+        return buffer.getvalue()
+
+    def html(self) -> str:
+        rows = self.rows
+        header = "".join(f"<th>{escape(_header(column))}</th>" for column in COLUMNS)
+        body = "".join(
+            f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
+            f"<td class=\"text\">{escape(row.input)}</td><td>{escape(_shapes(row))}</td><td>{row.epochs}</td>"
+            f"<td>{row.parameters:,}</td>"
+            + "".join(f"<td>{self.cell(row, column, ('<b>', '</b>'))}</td>" for column in COLUMNS) + "</tr>"
+            for row in rows)
+        paired = ""
+        if self.paired:
+            paired_header = "".join(f"<th>{escape(name)} {METRICS[name].arrow}</th>" for name in PAIRED_METRICS)
+            paired_body = "".join(
+                f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
+                f"<td class=\"text\">{escape(row.input)}</td>"
+                + "".join(f"<td>{escape(self.paired_cell(row, name))}</td>" for name in PAIRED_METRICS) + "</tr>"
+                for row in rows if row is not self.baseline)
+            paired = (f"<h2>Paired against the baseline</h2><p>{escape(self.paired_note())}</p><table><tr>"
+                      f"<th class=\"text\">variant</th><th class=\"text\">experiment</th><th class=\"text\">input</th>"
+                      f"{paired_header}</tr>{paired_body}</table>")
+        image_charts = "".join(
+            bar_chart([_label(row) for row in rows], {"mean": [row.values[(name, "mean")] for row in rows]},
+                      f"{name} {METRICS[name].arrow}", METRICS[name].axis_label)
+            for name in ("fscore@0.01", "silhouette_iou", "depth_abs_mean", "normal_angle_mean_deg"))
+        return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>sdfrender compare</title><style>"
+                "body{font-family:system-ui,sans-serif;margin:24px}table{border-collapse:collapse}"
+                "th,td{border-bottom:1px solid #ddd;padding:4px 8px;text-align:right}th{background:#f3f3f3}"
+                ".text{text-align:left}.plots{display:flex;flex-wrap:wrap;gap:12px}</style></head><body>"
+                f"<h1>Ablation (split {escape(self.split)})</h1><table><tr><th class=\"text\">variant</th>"
+                f"<th class=\"text\">experiment</th><th class=\"text\">input</th><th>shapes</th><th>epochs</th>"
+                f"<th>network parameters</th>{header}</tr>{body}</table><p>{escape(self.note())}</p>{paired}"
+                f"<div class=\"plots\">{_chamfer_chart(rows)}{image_charts}</div></body></html>\n")
+
+
+RESAMPLES_NOTE = f"percentile bootstrap, {RESAMPLES} resamples, seed {SEED}"
+
+
+def _shapes(row: Row) -> str:
+    return f"{row.shapes_ok}" + (f" (+{row.shapes_failed} failed)" if row.shapes_failed else "")
 
 
 def _header(column: tuple[str, str]) -> str:
@@ -150,39 +306,10 @@ def _header(column: tuple[str, str]) -> str:
     return f"{name} {statistic} {METRICS[name].arrow}"
 
 
-def _cell(row: Row, column: tuple[str, str], best: dict, bold: tuple[str, str]) -> str:
-    value = row.values[column]
-    if value is None:
-        return "-"
-    text = f"{value:.4g}"
-    return f"{bold[0]}{text}{bold[1]}" if value == best.get(column) else text
-
-
-def _markdown(rows: list[Row], best: dict, split: str) -> str:
-    header = ["variant", "experiment", "input", "shapes", *(_header(column) for column in COLUMNS)]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in rows:
-        cells = [row.variant, f"`{row.experiment.name}`", row.input, f"{row.shapes_ok}" + (f" (+{row.shapes_failed} failed)" if row.shapes_failed else ""),
-                 *(_cell(row, column, best, ("**", "**")) for column in COLUMNS)]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + f"\n\nSplit `{split}`; best value per column in bold. {_conventions_note()}\n"
-
-
 def _conventions_note() -> str:
     return ("chamfer_deepsdf: sum of mean squared distances both ways, x1000; chamfer_l1 in unit-sphere units; "
             "F-scores at 0.01 and 0.02 unit-sphere units; image metrics are means over the 'evaluation' rig's views "
             "(depth in unit-sphere units, normal angles in degrees).")
-
-
-def _csv(rows: list[Row]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["variant", "experiment", "input", "shapes_ok", "shapes_failed", "epochs", "parameters",
-                     *(f"{name}_{statistic}" for name, statistic in COLUMNS)])
-    for row in rows:
-        writer.writerow([row.variant, str(row.experiment), row.input, row.shapes_ok, row.shapes_failed, row.epochs, row.parameters,
-                         *("" if row.values[column] is None else row.values[column] for column in COLUMNS)])
-    return buffer.getvalue()
 
 
 def _chamfer_chart(rows: list[Row]) -> str:
@@ -193,26 +320,3 @@ def _chamfer_chart(rows: list[Row]) -> str:
 
 def _label(row: Row) -> str:
     return f"{row.experiment.name} ({row.input})"
-
-
-def _html(rows: list[Row], best: dict, split: str) -> str:
-    header = "".join(f"<th>{escape(_header(column))}</th>" for column in COLUMNS)
-    body = "".join(
-        f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
-        f"<td class=\"text\">{escape(row.input)}</td>"
-        f"<td>{row.shapes_ok}{f' (+{row.shapes_failed} failed)' if row.shapes_failed else ''}</td><td>{row.epochs}</td>"
-        f"<td>{row.parameters:,}</td>"
-        + "".join(f"<td>{_cell(row, column, best, ('<b>', '</b>'))}</td>" for column in COLUMNS) + "</tr>"
-        for row in rows)
-    image_charts = "".join(
-        bar_chart([_label(row) for row in rows], {"mean": [row.values[(name, "mean")] for row in rows]},
-                  f"{name} {METRICS[name].arrow}", METRICS[name].axis_label)
-        for name in ("fscore@0.01", "silhouette_iou", "depth_abs_mean", "normal_angle_mean_deg"))
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>sdfrender compare</title><style>"
-            "body{font-family:system-ui,sans-serif;margin:24px}table{border-collapse:collapse}"
-            "th,td{border-bottom:1px solid #ddd;padding:4px 8px;text-align:right}th{background:#f3f3f3}"
-            ".text{text-align:left}.plots{display:flex;flex-wrap:wrap;gap:12px}</style></head><body>"
-            f"<h1>Ablation (split {escape(split)})</h1><table><tr><th class=\"text\">variant</th>"
-            f"<th class=\"text\">experiment</th><th class=\"text\">input</th><th>shapes</th><th>epochs</th><th>network parameters</th>{header}</tr>"
-            f"{body}</table><p>Best per column in bold. {escape(_conventions_note())}</p>"
-            f"<div class=\"plots\">{_chamfer_chart(rows)}{image_charts}</div></body></html>\n")

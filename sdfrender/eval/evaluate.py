@@ -8,7 +8,8 @@ dataset's GT mesh over the fixed views of the ``evaluation`` rig
 ``EXP/eval/<split>/<input>/renders/<class>/<id>/``. Writes, per split and
 input (what the codes were fitted to), ``EXP/eval/<split>/<input>/metrics.json``
 (conventions, summary mean and median per metric over the reconstructed
-shapes, counts, and one entry per shape, failures included),
+shapes with their 95% bootstrap intervals, counts, and one entry per shape,
+failures included),
 ``metrics.csv`` (one row per shape) and ``report.html``
 (:mod:`sdfrender.eval.report`). A shape whose files are missing or unreadable
 fails alone, with its reason; the three outputs are all made before any is
@@ -104,9 +105,19 @@ def _fitting_rig(manifest: dict) -> str | None:
     return fit.get("rig") if isinstance(fit, dict) else None
 
 
-def _summary(values: list[float]) -> dict[str, float]:
+def _summary(values: list[float]) -> dict:
+    """Mean and median of the finite values, each with its 95% bootstrap interval over the shapes
+    (:mod:`sdfrender.eval.statistics`; None for one shape)."""
+    from sdfrender.eval.statistics import bootstrap_interval
+
     finite = [value for value in values if value is not None and np.isfinite(value)]
-    return {"mean": float(np.mean(finite)), "median": float(np.median(finite))} if finite else {"mean": None, "median": None}
+    if not finite:
+        return {"mean": None, "median": None, "mean_interval": None, "median_interval": None}
+    summary = {"mean": float(np.mean(finite)), "median": float(np.median(finite))}
+    for statistic in ("mean", "median"):
+        interval = bootstrap_interval(finite, statistic)
+        summary[f"{statistic}_interval"] = list(interval) if interval else None
+    return summary
 
 
 def _add_image_metrics(layout: ReconstructionLayout, out: EvaluationLayout, dataset, shapes: dict, evaluator: str, rig,

@@ -23,6 +23,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from sdfrender.eval.metric_info import METRICS
+from sdfrender.eval.statistics import RESAMPLES
 from sdfrender.eval.svg_plots import line_chart, strip_chart
 from sdfrender.experiment.layout import EvaluationLayout, ExperimentLayout, input_description, input_kind
 from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
@@ -143,12 +144,18 @@ def _image_provenance(metrics: dict) -> str:
 
 def _summary_table(metrics: dict) -> str:
     rows = [f"<tr><td class=\"text\">{escape(name)} {METRICS[name].arrow}</td><td>{_number(values['mean'])}</td>"
-            f"<td>{_number(values['median'])}</td><td class=\"text\">{escape(METRICS[name].unit)}</td></tr>"
+            f"<td>{_interval(values.get('mean_interval'))}</td><td>{_number(values['median'])}</td>"
+            f"<td>{_interval(values.get('median_interval'))}</td><td class=\"text\">{escape(METRICS[name].unit)}</td></tr>"
             for name, values in metrics["summary"].items()]
-    return ("<h2>Summary</h2><table><tr><th class=\"text\">metric</th><th>mean</th><th>median</th>"
-            "<th class=\"text\">unit</th></tr>" + "".join(rows) + "</table>"
+    return ("<h2>Summary</h2><table><tr><th class=\"text\">metric</th><th>mean</th><th>95% interval</th><th>median</th>"
+            "<th>95% interval</th><th class=\"text\">unit</th></tr>" + "".join(rows) + "</table>"
             "<p class=\"note\">\u2191 higher is better, \u2193 lower is better; over the shapes evaluated "
-            "(failures excluded). Conventions below.</p>")
+            f"(failures excluded); intervals: 95% percentile bootstrap over the shapes ({RESAMPLES} resamples), where "
+            "there are at least 2. Conventions below.</p>")
+
+
+def _interval(interval) -> str:
+    return "&ndash;" if not interval else f"{interval[0]:.4g} &ndash; {interval[1]:.4g}"
 
 
 def _plots(experiment: Path, metrics: dict, fit_curves: dict[str, list[float]]) -> str:

@@ -1,4 +1,5 @@
-"""sdfrender compare: variant names, the paper's row order, best values, every output format, clear errors."""
+"""sdfrender compare: variant names, the paper's row order, intervals, paired tests, significantly best values,
+every output format, clear errors."""
 
 from __future__ import annotations
 
@@ -6,18 +7,28 @@ import csv
 import json
 import shutil
 
+import numpy as np
+
 from sdfrender.cli import main
 from sdfrender.eval.compare import COLUMNS, variant_name
+from sdfrender.eval.statistics import bootstrap_interval
 from sdfrender_model.spec import SHIPPED_SPECS, load_spec
 
+SHAPE_FACTORS = (0.8, 0.9, 1.0, 1.0, 1.0, 1.0, 1.1, 1.2)  # per-shape values around a row's value: mean and median 1
 
-def evaluated(root, spec_name, chamfer, split="test", input="sdf"):
+
+def evaluated(root, spec_name, chamfer, split="test", input="sdf", factors=SHAPE_FACTORS):
+    """An experiment with a metrics.json whose 8 shapes score ``chamfer`` times ``factors`` in every metric."""
     experiment = root / spec_name
     (experiment / "eval" / split / input).mkdir(parents=True)
     shutil.copy(SHIPPED_SPECS / f"{spec_name}.json", experiment / "spec.json")
-    summary = {name: {"mean": chamfer, "median": chamfer / 2} for name, _ in COLUMNS}
+    names = {name for name, _ in COLUMNS}
+    shapes = {f"airplane/{index}": {"status": "ok", **{name: chamfer * factor for name in names}}
+              for index, factor in enumerate(factors)}
+    values = [chamfer * factor for factor in factors]
+    summary = {name: {"mean": float(np.mean(values)), "median": float(np.median(values))} for name in names}
     (experiment / "eval" / split / input / "metrics.json").write_text(json.dumps(
-        {"split": split, "input": input, "shapes_ok": 8, "shapes_failed": 0, "summary": summary, "shapes": {}}))
+        {"split": split, "input": input, "shapes_ok": len(shapes), "shapes_failed": 0, "summary": summary, "shapes": shapes}))
     return experiment
 
 
@@ -40,12 +51,39 @@ def test_compare_orders_rows_as_the_paper_and_marks_the_best(tmp_path, capsys):
     rows = list(csv.DictReader((out / "compare.csv").open()))
     assert [row["variant"] for row in rows] == ["DeepSDF", "attention: self-attention",
                                                 "local codes + attention: self-attention + PE (L=3)"]
-    assert rows[0]["chamfer_deepsdf_median"] == "2.0" and int(rows[0]["parameters"]) > 100_000
+    assert rows[0]["chamfer_deepsdf_median"] == "4.0" and int(rows[0]["parameters"]) > 100_000
     markdown = (out / "compare.md").read_text()
-    assert "| attention: self-attention | `attention-self-cpu` | sdf | 8 | **2** | **1** |" in markdown
+    # every shape of attention-self is better than the others': bold, with the intervals over its 8 shapes
+    low, high = bootstrap_interval([2.0 * factor for factor in SHAPE_FACTORS], "mean")
+    median_low, median_high = bootstrap_interval([2.0 * factor for factor in SHAPE_FACTORS], "median")
+    assert (f"| attention: self-attention | `attention-self-cpu` | sdf | 8 | **2 [{low:.4g}, {high:.4g}]** | "
+            f"**2 [{median_low:.4g}, {median_high:.4g}]** |") in markdown
+    assert float(rows[1]["chamfer_deepsdf_mean_low"]) == low and float(rows[1]["chamfer_deepsdf_mean_high"]) == high
+    # paired against the DeepSDF row: -2 per shape on average, p of 8 same-sign differences (exact: 2 / 2^8)
+    assert rows[1]["baseline"] == "deepsdf-cpu (sdf)" and float(rows[1]["chamfer_deepsdf_diff"]) == -2.0
+    assert float(rows[1]["chamfer_deepsdf_diff_p"]) == 2 / 2 ** 8 and rows[0]["chamfer_deepsdf_diff"] == ""
+    assert "Against the baseline deepsdf-cpu (sdf)" in markdown
     assert markdown in capsys.readouterr().out
     html = (out / "compare.html").read_text()
-    assert html.count("<svg") == 5 and "<b>2</b>" in html
+    assert html.count("<svg") == 5 and f"<b>2 [{low:.4g}, {high:.4g}]</b>" in html and "Paired against the baseline" in html
+
+
+def test_only_a_significantly_best_value_is_bold_and_copies_differ_by_nothing(tmp_path):
+    """Two copies of one experiment: a zero paired difference, p = 1, nothing bold. A row better on 4 shapes
+    and worse on 4 (the same mean) is not significantly best either."""
+    first = evaluated(tmp_path / "a", "deepsdf-cpu", 4.0)
+    second = evaluated(tmp_path / "b", "deepsdf-cpu", 4.0)
+    mixed = evaluated(tmp_path / "c", "attention-self-cpu", 4.0, factors=(0.5, 1.5, 0.6, 1.4, 0.7, 1.3, 0.8, 1.2))
+    out = tmp_path / "compare"
+    assert main(["compare", str(first), str(second), str(mixed), "--baseline", str(second), "--out", str(out)]) == 0
+    rows = {row["experiment"]: row for row in csv.DictReader((out / "compare.csv").open())}
+    copy = rows[str(first)]
+    assert copy["baseline"] == "deepsdf-cpu (sdf)" and float(copy["chamfer_deepsdf_diff"]) == 0.0
+    assert float(copy["chamfer_deepsdf_diff_p"]) == 1.0 and rows[str(second)]["chamfer_deepsdf_diff"] == ""
+    assert float(rows[str(mixed)]["chamfer_deepsdf_diff_p"]) > 0.05
+    assert "**" not in (out / "compare.md").read_text().split("\n\n")[0]  # the main table: nothing bold
+    assert main(["compare", str(first), "--baseline", str(tmp_path / "elsewhere"), "--out", str(out)]) == 2
+
     assert (out / "chamfer.svg").read_text().startswith("<svg")
 
 
