@@ -159,7 +159,7 @@ def mesh_scores(predicted, truth: Path, points: int = 30000, seed: int = 0) -> d
 
 
 def _add_fits(layout: ReconstructionLayout, out: EvaluationLayout, shapes: dict, reconstructions: dict) -> dict[str, list[float]]:
-    """Each scored shape's fit: its loss summary from reconstruct.json into its entry, its view fit's images
+    """Each scored shape's fit: its loss summary (and flag, where it has one) from reconstruct.json into its entry, its view fit's images
     (input views) copied beside its renders, so the report's folder holds all it shows; and the loss per
     iteration of every fitted shape, by id."""
     from sdfrender.utils.atomic_io import copy_file, is_temporary
@@ -171,6 +171,8 @@ def _add_fits(layout: ReconstructionLayout, out: EvaluationLayout, shapes: dict,
         if not isinstance(summary, dict):
             continue
         entry["fit_losses"] = summary
+        if isinstance(reconstructions[shape_id].get("fit_flag"), str):
+            entry["fit_flag"] = reconstructions[shape_id]["fit_flag"]
         try:
             losses = load_tensors(layout.code(shape_id), "fitted code file").get("losses")
         except (CheckpointError, AttributeError):

@@ -1,10 +1,10 @@
 """``EXP/eval/<split>/<input>/report.html``: the evaluation of one split's reconstructions from one input as a page to look at.
 
-A summary table (mean and median of every metric, with its unit and
-direction), plots (training loss, per-shape metric distributions), one row
+A summary table (mean and median of every metric with their 95% intervals,
+its unit and direction), plots (training loss, fit losses, per-shape metric distributions), one row
 per shape with GT and neural thumbnails (shaded, normals, depth and normal
 error maps) of the first evaluation view and links to its turntable and
-frames, failures, the conventions, the spec and the software versions.
+frames, flagged fits, failures, the conventions, the spec and the software versions.
 
 The page references only files inside ``EXP/eval/`` (relative links) and
 inlines its plots as SVG, so the folder opens offline and can be copied
@@ -88,6 +88,7 @@ def report_page(experiment: Path, metrics: dict, fit_curves: dict[str, list[floa
         _summary_table(metrics),
         _plots(experiment, metrics, fit_curves or {}),
         _shape_rows(out.parent, metrics),
+        _flagged_fits(metrics),
         _failures(metrics),
         _conventions(metrics),
         _provenance(experiment),
@@ -224,6 +225,18 @@ def _shape_rows(eval_folder: Path, metrics: dict) -> str:
               "evaluation rig): the target's depth, the fitted code's, and their error.</p>")
     return (f"<h2>Shapes</h2>{legend}<table><tr><th class=\"text\">shape</th>{header}</tr>"
             + "".join(rows) + "</table>")
+
+
+def _flagged_fits(metrics: dict) -> str:
+    flagged = {shape_id: entry["fit_flag"] for shape_id, entry in metrics["shapes"].items() if entry.get("fit_flag")}
+    if not flagged:
+        return ""
+    rows = "".join(f"<tr><td class=\"text\">{escape(shape_id)}</td><td class=\"text\">{escape(flag)}</td></tr>"
+                   for shape_id, flag in flagged.items())
+    return ("<h2>Flagged fits</h2><p class=\"note\">Fits whose loss says they did not find the shape "
+            "(sdfrender.experiment.fit_diagnostics): a final loss far above training's, or above the fit's first. "
+            "Their metrics are in the tables above.</p>"
+            f"<table><tr><th class=\"text\">shape</th><th class=\"text\">why</th></tr>{rows}</table>")
 
 
 def _failures(metrics: dict) -> str:

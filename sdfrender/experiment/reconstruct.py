@@ -8,7 +8,8 @@ writes ``meshes_original/`` in the mesh's input frame) and
 ``fitting_views/<class>/<id>/`` (view fits: per view the target's and the
 fitted code's depth and their depth error, as PNGs) and ``reconstruct.json``
 (per shape: status or error, the fit's first, final and best loss and the
-iteration of the best, seconds for fit and mesh, SDF evaluations used by
+iteration of the best, a ``fit_flag`` where the fit looks wrong
+(:mod:`sdfrender.experiment.fit_diagnostics`), seconds for fit and mesh, SDF evaluations used by
 meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
 an interrupted run are removed. One process writes a split's folder at a time.
@@ -68,6 +69,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     are rendered from the dataset's meshes)."""
     from tqdm import tqdm
 
+    from sdfrender.experiment.fit_diagnostics import fit_flag, training_loss
     from sdfrender.experiment.view_fitting import fit_views, fitted_images, loss_summary, mean_codes, write_fitting_views
     from sdfrender_model.array_files import read_npz
     from sdfrender_model.field import ShapeField, default_precision
@@ -75,6 +77,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     from sdfrender_model.meshing import extract_mesh
 
     model, trained_ids, spec = trained
+    trained_loss = training_loss(layout.experiment)
     manifest = _read_manifest(layout)
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
     if layout.input != source:
@@ -113,6 +116,10 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
         mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
+        flag = fit_flag(loss_summary(losses), source, trained_loss)
+        if flag:
+            record["fit_flag"] = flag
+            bar.write(f"warning: {shape_id}: {flag}", file=sys.stderr)
         record.update(fit_losses=loss_summary(losses), fit_seconds=round(fitted_at - start, 2),
                       mesh_seconds=round(time.perf_counter() - fitted_at, 2),
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import shutil
 
@@ -200,3 +201,35 @@ def test_fitting_a_local_variant_fits_its_mlp_too():
                                FitSpec(iterations=30, samples=1000))
     assert fitted.codes.local and fitted.codes.w2.abs().sum() > 0  # the shape's MLP moved off its zero start
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
+
+
+def test_a_diverging_fit_is_flagged_and_a_good_one_is_not(trained, tmp_path, monkeypatch, capsys):
+    """A fit that climbs its loss (Adam maximizing it) ends above its first loss: flagged in reconstruct.json,
+    on stderr, in metrics.json and the report. The default fit of the same shapes: none flagged."""
+    experiment, samples = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    assert main(["reconstruct", str(copy), *FAST, "--tag", "good"]) == 0
+    good = json.loads(ReconstructionLayout(copy, "train", "sdf-good").manifest.read_text())["shapes"]
+    assert all("fit_flag" not in record for record in good.values()), good
+    monkeypatch.setattr(torch.optim, "Adam", functools.partial(torch.optim.Adam, maximize=True))
+    assert main(["reconstruct", str(copy), *FAST, "--iterations", "10", "--tag", "wild"]) == 0
+    wild = json.loads(ReconstructionLayout(copy, "train", "sdf-wild").manifest.read_text())["shapes"]
+    assert all(record["fit_flag"].startswith("diverged: final loss") for record in wild.values()), wild
+    assert "warning: " in capsys.readouterr().err
+    assert main(["evaluate", str(copy), "--split", "train", "--input", "sdf-wild", "--no-images", "--quiet"]) == 0
+    metrics = json.loads(EvaluationLayout(copy, "train", "sdf-wild").metrics.read_text())
+    assert {shape_id: entry["fit_flag"] for shape_id, entry in metrics["shapes"].items()} == \
+        {shape_id: record["fit_flag"] for shape_id, record in wild.items()}
+    assert "<h2>Flagged fits</h2>" in EvaluationLayout(copy, "train", "sdf-wild").report.read_text()
+
+
+def test_a_fit_ending_far_above_the_training_loss_is_flagged():
+    from sdfrender.experiment.fit_diagnostics import TRAINING_LOSS_RATIO, fit_flag
+
+    summary = {"first": 0.5, "final": 0.04, "best": 0.04, "best_iteration": 9}
+    assert "4.0x training's final loss 0.01" in fit_flag(summary, "sdf", 0.01)
+    assert fit_flag(summary, "sdf", 0.04 / TRAINING_LOSS_RATIO * 1.01) is None  # within the ratio
+    assert fit_flag(summary, "views", 0.01) is None  # an image loss is not training's loss
+    assert fit_flag(summary, "sdf", None) is None  # no training log (an import)
+    assert fit_flag({**summary, "final": float("nan")}, "views", None) == "final loss nan is not finite"
+    assert fit_flag(None, "learned", 0.01) is None

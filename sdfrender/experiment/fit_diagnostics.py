@@ -1,0 +1,43 @@
+"""Fits that went wrong, flagged: a reconstruction's fit-loss summary against what training reached.
+
+A code fitted to a held-out shape's SDF samples minimizes the same loss that training minimized over the
+training shapes (clamped L1 plus code regularization), so a fit that ends far above training's final loss
+has not found the shape: a bad start, a learning rate too high for the code, a network that cannot
+represent it. Fits to images minimize another loss, so for them (and where an experiment has no training
+log, as imported ones may not) only a fit that diverged or never came down is flagged.
+
+Thresholds (recorded with every flag, shown in the report):
+- :data:`TRAINING_LOSS_RATIO`: the final loss above this many times training's final loss;
+- a final loss above the first (the fit moved away from the shape), or a final loss that is not finite.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+TRAINING_LOSS_RATIO = 3.0
+SAMPLE_INPUTS = ("sdf", "points")  # inputs fitted with training's own loss
+
+
+def training_loss(experiment: Path) -> float | None:
+    """The loss of the last epoch in the experiment's training log (None where it has none)."""
+    from sdfrender_model.checkpoint import read_training_log
+
+    losses = [record["loss"] for record in read_training_log(experiment) if isinstance(record.get("loss"), (int, float))]
+    return float(losses[-1]) if losses and math.isfinite(losses[-1]) else None
+
+
+def fit_flag(summary: dict | None, kind: str, trained_loss: float | None) -> str | None:
+    """Why a fit (its :func:`~sdfrender.experiment.view_fitting.loss_summary`) looks wrong, in one line, or None."""
+    if not summary:
+        return None
+    first, final = summary["first"], summary["final"]
+    if not math.isfinite(final):
+        return f"final loss {final} is not finite"
+    if final > first:
+        return f"diverged: final loss {final:.4g} above the first, {first:.4g}"
+    if kind in SAMPLE_INPUTS and trained_loss and final > TRAINING_LOSS_RATIO * trained_loss:
+        return (f"final loss {final:.4g} is {final / trained_loss:.1f}x training's final loss {trained_loss:.4g} "
+                f"(flagged above {TRAINING_LOSS_RATIO:g}x)")
+    return None
