@@ -25,9 +25,11 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from html import escape
 from pathlib import Path
+
+import numpy as np
 
 from sdfrender.eval.metric_info import METRICS
 from sdfrender.eval.statistics import RESAMPLES, SEED, SIGNIFICANCE, PairedDifference, bootstrap_interval, paired_difference
@@ -66,11 +68,47 @@ class Row:
     dataset: str | None = None  # the dataset folder it was trained on, where recorded
     rig: str | None = None      # the rig of its image metrics, where it has them
     per_shape: dict[str, dict[str, float]] = field(default_factory=dict)  # metric -> shape id -> value (ok shapes)
+    seed: int | None = None     # the training seed (None for a row of several seeds)
+    spec_key: str = ""          # the spec without its seed: rows of one spec_key and input differ by seed alone
+    seed_rows: list["Row"] = field(default_factory=list)  # a row of several seeds: one row per seed
 
     def interval(self, column: tuple[str, str]) -> tuple[float, float] | None:
         """The 95% bootstrap interval of a column's statistic over the row's shapes."""
         name, statistic = column
         return bootstrap_interval(list(self.per_shape.get(name, {}).values()), statistic)
+
+    def seed_spread(self, column: tuple[str, str]) -> float | None:
+        """The standard deviation (n - 1) of a column's value over the seeds of a row of several seeds."""
+        values = [row.values[column] for row in self.seed_rows if row.values[column] is not None]
+        return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
+def seeds_aggregated(rows: list[Row]) -> list[Row]:
+    """``rows`` with each set of rows that differ only by training seed (one spec and input, two or more
+    seeds) replaced, where its first row was, by one row of their mean: each column the mean of the seeds'
+    values, each shape's metric the mean over the seeds that scored it (shapes every seed scored)."""
+    groups: dict[tuple[str, str], list[Row]] = {}
+    for row in rows:
+        groups.setdefault((row.spec_key, row.input), []).append(row)
+    aggregated = []
+    for row in rows:
+        group = groups[(row.spec_key, row.input)]
+        if len(group) < 2 or len({member.seed for member in group}) < len(group):
+            aggregated.append(row)
+        elif row is group[0]:
+            values = {column: _mean([member.values[column] for member in group]) for column in COLUMNS}
+            per_shape = {name: {shape: float(np.mean([member.per_shape[name][shape] for member in group]))
+                                for shape in set.intersection(*(set(member.per_shape.get(name, {})) for member in group))}
+                         for name in PAIRED_METRICS}
+            aggregated.append(Row(row.variant, row.experiment, row.input, min(member.shapes_ok for member in group),
+                                  max(member.shapes_failed for member in group), row.epochs, row.parameters, values,
+                                  row.dataset, row.rig, per_shape, None, row.spec_key, group))
+    return aggregated
+
+
+def _mean(values: list[float | None]) -> float | None:
+    known = [value for value in values if value is not None]
+    return float(np.mean(known)) if len(known) == len(values) and known else None
 
 
 PAIRED_METRICS = tuple(dict.fromkeys(name for name, _ in COLUMNS))  # each metric once, paired against the baseline
@@ -106,6 +144,7 @@ def read_rows(experiment: Path, split: str, input: str | None = None) -> list[Ro
         raise CompareError(f"{experiment}: split {split!r} not evaluated{f' from input {input!r}' if input else ''}; "
                            f"run 'sdfrender evaluate {experiment} --split {split}{inputs}' first")
     spec = load_spec(spec_path(experiment))
+    spec_key = json.dumps({"network": asdict(spec.network), "training": {**asdict(spec.training), "seed": None}}, sort_keys=True)
     parameters = sum(parameter.numel() for parameter in SDFNetwork(spec.network).parameters())
     rows = []
     for evaluation in evaluations:
@@ -118,7 +157,7 @@ def read_rows(experiment: Path, split: str, input: str | None = None) -> list[Ro
         values = {(name, statistic): metrics["summary"].get(name, {}).get(statistic) for name, statistic in COLUMNS}
         rows.append(Row(variant_name(spec.network), experiment, evaluation.input, metrics["shapes_ok"], metrics["shapes_failed"],
                         spec.training.epochs, parameters, values, _trained_on(experiment), (metrics.get("images") or {}).get("rig"),
-                        _per_shape(metrics)))
+                        _per_shape(metrics), spec.training.seed, spec_key))
     return rows
 
 
@@ -156,6 +195,7 @@ def compare(experiments: list[Path], split: str, out: Path, input: str | None = 
     the first row of ``baseline`` (default: the table's first row), written into ``out``."""
     rows = sorted((row for experiment in experiments for row in read_rows(experiment, split, input)), key=_order)
     _check_comparable(rows)
+    rows = seeds_aggregated(rows)
     table = Table(rows, _baseline(rows, baseline), split)
     out = Path(out)
     for name, text in (("compare.md", table.markdown()), ("compare.csv", table.csv()),
@@ -168,7 +208,7 @@ def compare(experiments: list[Path], split: str, out: Path, input: str | None = 
 def _baseline(rows: list[Row], experiment: Path | None) -> Row:
     if experiment is None:
         return rows[0]
-    match = [row for row in rows if row.experiment.resolve() == Path(experiment).resolve()]
+    match = [row for row in rows if Path(experiment).resolve() in {member.experiment.resolve() for member in row.seed_rows or [row]}]
     if not match:
         raise CompareError(f"{experiment}: --baseline is none of the experiments compared")
     return match[0]
@@ -180,7 +220,7 @@ class Table:
     def __init__(self, rows: list[Row], baseline: Row, split: str):
         self.rows, self.baseline, self.split = rows, baseline, split
         self.paired = {id(row): {name: paired_difference(row.per_shape[name], baseline.per_shape[name]) for name in PAIRED_METRICS}
-                       for row in rows if row is not baseline}
+                       for row in (member for row in rows for member in [row, *row.seed_rows]) if row is not baseline}
         self.bold = {column: self._significantly_best(column) for column in COLUMNS}
 
     def _significantly_best(self, column: tuple[str, str]) -> Row | None:
@@ -203,8 +243,9 @@ class Table:
         value = row.values[column]
         if value is None:
             return "-"
-        interval = row.interval(column)
-        text = f"{value:.4g}" + (f" [{interval[0]:.4g}, {interval[1]:.4g}]" if interval else "")
+        interval, spread = row.interval(column), row.seed_spread(column)
+        text = (f"{value:.4g}" + (f" \u00b1{spread:.2g}" if spread is not None else "")
+                + (f" [{interval[0]:.4g}, {interval[1]:.4g}]" if interval else ""))
         return f"{bold[0]}{text}{bold[1]}" if self.bold[column] is row else text
 
     def paired_cell(self, row: Row, name: str) -> str:
@@ -215,7 +256,10 @@ class Table:
         return f"{difference.mean:+.4g}{interval} p={difference.p_value:.2g}"
 
     def note(self) -> str:
-        return (f"Split {self.split}. Brackets: 95% bootstrap intervals over the shapes ({RESAMPLES_NOTE}). Bold: a column's "
+        seeds = ("A row of several seeds (experiments of one spec that differ only by training.seed) gives the mean of "
+                 "the seeds' values \u00b1 their standard deviation, and its shapes' values averaged over the seeds; "
+                 "compare.csv keeps each seed's row. " if any(row.seed_rows for row in self.rows) else "")
+        return (f"Split {self.split}. {seeds}Brackets: 95% bootstrap intervals over the shapes ({RESAMPLES_NOTE}). Bold: a column's "
                 f"best value, where a paired Wilcoxon signed-rank test over the shapes both rows scored finds it better "
                 f"than every other row's (p < {SIGNIFICANCE}, uncorrected); none is bold where no row is. {_conventions_note()}")
 
@@ -227,7 +271,7 @@ class Table:
         header = ["variant", "experiment", "input", "shapes", *(_header(column) for column in COLUMNS)]
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for row in self.rows:
-            lines.append("| " + " | ".join([row.variant, f"`{row.experiment.name}`", row.input, _shapes(row),
+            lines.append("| " + " | ".join([row.variant, _experiments(row, "`"), row.input, _shapes(row),
                                             *(self.cell(row, column, ("**", "**")) for column in COLUMNS)]) + " |")
         text = "\n".join(lines) + f"\n\n{self.note()}\n"
         if self.paired:
@@ -235,7 +279,7 @@ class Table:
             lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
             for row in self.rows:
                 if row is not self.baseline:
-                    lines.append("| " + " | ".join([row.variant, f"`{row.experiment.name}`", row.input,
+                    lines.append("| " + " | ".join([row.variant, _experiments(row, "`"), row.input,
                                                     *(self.paired_cell(row, name) for name in PAIRED_METRICS)]) + " |")
             text += f"\n{self.paired_note()}\n\n" + "\n".join(lines) + "\n"
         return text
@@ -243,28 +287,29 @@ class Table:
     def csv(self) -> str:
         buffer = io.StringIO()
         writer = csv.writer(buffer)
-        writer.writerow(["variant", "experiment", "input", "shapes_ok", "shapes_failed", "epochs", "parameters",
-                         *(f"{name}_{statistic}{part}" for name, statistic in COLUMNS for part in ("", "_low", "_high")),
+        writer.writerow(["variant", "experiment", "input", "shapes_ok", "shapes_failed", "epochs", "parameters", "seed", "seeds",
+                         *(f"{name}_{statistic}{part}" for name, statistic in COLUMNS for part in ("", "_low", "_high", "_seed_std")),
                          "baseline", *(f"{name}_diff{part}" for name in PAIRED_METRICS for part in ("", "_low", "_high", "_p"))])
-        for row in self.rows:
+        for row in (member for row in self.rows for member in [row, *row.seed_rows]):  # a row of seeds, then each seed's
             values = []
             for column in COLUMNS:
-                interval = row.interval(column) or ("", "")
-                values += ["" if row.values[column] is None else row.values[column], *interval]
+                interval, spread = row.interval(column) or ("", ""), row.seed_spread(column)
+                values += ["" if row.values[column] is None else row.values[column], *interval, "" if spread is None else spread]
             paired = []
             for name in PAIRED_METRICS:
                 difference: PairedDifference | None = self.paired.get(id(row), {}).get(name)
                 paired += ["", "", "", ""] if difference is None else \
                     [difference.mean, *(difference.interval or ("", "")), difference.p_value]
-            writer.writerow([row.variant, str(row.experiment), row.input, row.shapes_ok, row.shapes_failed, row.epochs,
-                             row.parameters, *values, _label(self.baseline), *paired])
+            writer.writerow([row.variant, _experiments(row), row.input, row.shapes_ok, row.shapes_failed, row.epochs,
+                             row.parameters, "" if row.seed is None else row.seed, len(row.seed_rows) or 1, *values,
+                             _label(self.baseline), *paired])
         return buffer.getvalue()
 
     def html(self) -> str:
         rows = self.rows
         header = "".join(f"<th>{escape(_header(column))}</th>" for column in COLUMNS)
         body = "".join(
-            f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
+            f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(_experiments(row))}</code></td>"
             f"<td class=\"text\">{escape(row.input)}</td><td>{escape(_shapes(row))}</td><td>{row.epochs}</td>"
             f"<td>{row.parameters:,}</td>"
             + "".join(f"<td>{self.cell(row, column, ('<b>', '</b>'))}</td>" for column in COLUMNS) + "</tr>"
@@ -273,7 +318,7 @@ class Table:
         if self.paired:
             paired_header = "".join(f"<th>{escape(name)} {METRICS[name].arrow}</th>" for name in PAIRED_METRICS)
             paired_body = "".join(
-                f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(str(row.experiment))}</code></td>"
+                f"<tr><td class=\"text\">{escape(row.variant)}</td><td class=\"text\"><code>{escape(_experiments(row))}</code></td>"
                 f"<td class=\"text\">{escape(row.input)}</td>"
                 + "".join(f"<td>{escape(self.paired_cell(row, name))}</td>" for name in PAIRED_METRICS) + "</tr>"
                 for row in rows if row is not self.baseline)
@@ -319,4 +364,11 @@ def _chamfer_chart(rows: list[Row]) -> str:
 
 
 def _label(row: Row) -> str:
-    return f"{row.experiment.name} ({row.input})"
+    seeds = f" +{len(row.seed_rows) - 1} seeds" if row.seed_rows else ""
+    return f"{row.experiment.name}{seeds} ({row.input})"
+
+
+def _experiments(row: Row, quote: str = "") -> str:
+    """The experiment folder of a row (its name, quoted, where ``quote`` is given), or each of its seeds'."""
+    members = row.seed_rows or [row]
+    return ", ".join(f"{quote}{member.experiment.name}{quote}" if quote else str(member.experiment) for member in members)

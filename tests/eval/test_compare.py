@@ -108,3 +108,26 @@ def test_evaluations_of_one_split_from_different_inputs_are_rows_side_by_side(tm
     assert "(views)" in (out / "chamfer.svg").read_text()
     assert main(["compare", str(experiment), "--input", "views", "--out", str(out)]) == 0
     assert [row["input"] for row in csv.DictReader((out / "compare.csv").open())] == ["views"]
+
+
+def test_experiments_of_one_spec_that_differ_by_seed_are_one_row_and_the_csv_keeps_each(tmp_path):
+    seeds = []
+    for seed, chamfer in enumerate((4.0, 5.0, 6.0)):
+        experiment = evaluated(tmp_path / f"seed{seed}", "deepsdf-cpu", chamfer)
+        spec = json.loads((experiment / "spec.json").read_text())
+        spec["training"]["seed"] = seed
+        (experiment / "spec.json").write_text(json.dumps(spec))
+        seeds.append(experiment)
+    attention = evaluated(tmp_path, "attention-self-cpu", 2.0)
+    out = tmp_path / "compare"
+    assert main(["compare", *map(str, seeds), str(attention), "--out", str(out)]) == 0
+    markdown = (out / "compare.md").read_text()
+    low, high = bootstrap_interval([5.0 * factor for factor in SHAPE_FACTORS], "mean")  # each shape's mean over the seeds
+    assert f"| DeepSDF | `deepsdf-cpu`, `deepsdf-cpu`, `deepsdf-cpu` | sdf | 8 | 5 \u00b11 [{low:.4g}, {high:.4g}] |" in markdown
+    assert "compare.csv keeps each seed's row" in markdown and markdown.count("| DeepSDF |") == 1
+    rows = list(csv.DictReader((out / "compare.csv").open()))
+    assert [(row["seeds"], row["seed"], row["chamfer_deepsdf_mean"]) for row in rows[:4]] == \
+        [("3", "", "5.0"), ("1", "0", "4.0"), ("1", "1", "5.0"), ("1", "2", "6.0")]
+    assert float(rows[0]["chamfer_deepsdf_mean_seed_std"]) == 1.0 and rows[1]["chamfer_deepsdf_mean_seed_std"] == ""
+    # the baseline is the row of seeds; attention is paired against each shape's mean over them
+    assert rows[4]["baseline"] == "deepsdf-cpu +2 seeds (sdf)" and float(rows[4]["chamfer_deepsdf_diff"]) == -3.0

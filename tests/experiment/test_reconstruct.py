@@ -127,6 +127,8 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
     assert json.loads(learned.manifest.read_text())["settings"]["input"] == "learned"
     assert {key: json.loads(short.manifest.read_text())["settings"][key] for key in ("input", "tag")} == {"input": "sdf", "tag": "short"}
     assert json.loads(short.manifest.read_text())["settings"]["fit"]["iterations"] == 3
+    fits = [*json.loads(sdf.manifest.read_text())["shapes"].values(), *json.loads(short.manifest.read_text())["shapes"].values()]
+    assert all(record["fit_losses"]["final"] < record["fit_losses"]["first"] and "fit_flag" not in record for record in fits)
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2  # which one?
     assert "split 'train' has reconstructions from sdf, sdf-short, learned; pass --input" in capsys.readouterr().err
     for name in names:
@@ -205,12 +207,9 @@ def test_fitting_a_local_variant_fits_its_mlp_too():
 
 def test_a_diverging_fit_is_flagged_and_a_good_one_is_not(trained, tmp_path, monkeypatch, capsys):
     """A fit that climbs its loss (Adam maximizing it) ends above its first loss: flagged in reconstruct.json,
-    on stderr, in metrics.json and the report. The default fit of the same shapes: none flagged."""
+    on stderr, in metrics.json and the report. (Fits that are fine are not flagged: the side-by-side test.)"""
     experiment, samples = trained
     copy = copy_trained(experiment, tmp_path / "exp")
-    assert main(["reconstruct", str(copy), *FAST, "--tag", "good"]) == 0
-    good = json.loads(ReconstructionLayout(copy, "train", "sdf-good").manifest.read_text())["shapes"]
-    assert all("fit_flag" not in record for record in good.values()), good
     monkeypatch.setattr(torch.optim, "Adam", functools.partial(torch.optim.Adam, maximize=True))
     assert main(["reconstruct", str(copy), *FAST, "--iterations", "10", "--tag", "wild"]) == 0
     wild = json.loads(ReconstructionLayout(copy, "train", "sdf-wild").manifest.read_text())["shapes"]
