@@ -9,10 +9,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import warnings
 
-from sdfrender import __version__
+# OpenMP threads that wait for work sleep rather than spin: beside another busy process (another job, the
+# other ranks of a torchrun) a thread spinning for a descheduled peer costs the command more than the
+# share of the cores it lost (bench/contention.py). OpenMP reads it when torch loads, so it is set here,
+# at the command boundary, before any command module imports torch; a value the user set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from sdfrender import __version__  # noqa: E402
 from sdfrender.cli import (
     compare, demo, doctor, evaluate, export, import_experiment, metrics, prepare, query, reconstruct, regress, render, slice,
     train,
