@@ -234,7 +234,7 @@ def _flagged_fits(metrics: dict) -> str:
     rows = "".join(f"<tr><td class=\"text\">{escape(shape_id)}</td><td class=\"text\">{escape(flag)}</td></tr>"
                    for shape_id, flag in flagged.items())
     return ("<h2>Flagged fits</h2><p class=\"note\">Fits whose loss says they did not find the shape "
-            "(sdfrender.experiment.fit_diagnostics): a final loss far above training's, or above the fit's first. "
+            "(sdfrender.experiment.fit_diagnostics): a final loss far above training's, or far above the fit's first. "
             "Their metrics are in the tables above.</p>"
             f"<table><tr><th class=\"text\">shape</th><th class=\"text\">why</th></tr>{rows}</table>")
 

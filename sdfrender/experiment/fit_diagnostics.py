@@ -8,7 +8,9 @@ log, as imported ones may not) only a fit that diverged or never came down is fl
 
 Thresholds (recorded with every flag, shown in the report):
 - :data:`TRAINING_LOSS_RATIO`: the final loss above this many times training's final loss;
-- a final loss above the first (the fit moved away from the shape), or a final loss that is not finite.
+- :data:`DIVERGENCE_RATIO`: the final loss above this many times the first (the fit moved away from the
+  shape; each iteration's loss is of a random batch, so a fit that barely moves can end a little above
+  its start), or a final loss that is not finite.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import math
 from pathlib import Path
 
 TRAINING_LOSS_RATIO = 3.0
+DIVERGENCE_RATIO = 1.25
 SAMPLE_INPUTS = ("sdf", "points")  # inputs fitted with training's own loss
 
 
@@ -35,8 +38,8 @@ def fit_flag(summary: dict | None, kind: str, trained_loss: float | None) -> str
     first, final = summary["first"], summary["final"]
     if not math.isfinite(final):
         return f"final loss {final} is not finite"
-    if final > first:
-        return f"diverged: final loss {final:.4g} above the first, {first:.4g}"
+    if final > DIVERGENCE_RATIO * first:
+        return f"diverged: final loss {final:.4g} is {final / first:.2f}x the first, {first:.4g} (flagged above {DIVERGENCE_RATIO:g}x)"
     if kind in SAMPLE_INPUTS and trained_loss and final > TRAINING_LOSS_RATIO * trained_loss:
         return (f"final loss {final:.4g} is {final / trained_loss:.1f}x training's final loss {trained_loss:.4g} "
                 f"(flagged above {TRAINING_LOSS_RATIO:g}x)")

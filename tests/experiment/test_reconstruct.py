@@ -70,7 +70,11 @@ def test_reconstruct_and_evaluate_a_split(trained, capsys):
     assert main(["evaluate", str(experiment), "--split", "train", "--no-images"]) == 0
     report = json.loads((experiment / "eval" / "train" / "sdf" / "metrics.json").read_text())
     assert report["shapes_ok"] == 4 and set(report["summary"]) == set(METRIC_NAMES)
-    assert all(set(values) == {"mean", "median"} for values in report["summary"].values())
+    assert all(set(values) == {"mean", "median", "mean_interval", "median_interval"} for values in report["summary"].values())
+    for name, values in report["summary"].items():  # the intervals over the 4 shapes hold their statistic
+        for statistic in ("mean", "median"):
+            low, high = values[f"{statistic}_interval"]
+            assert low <= values[statistic] <= high, (name, statistic)
     assert "x1000" in report["conventions"]["chamfer_deepsdf"] and "images" not in report
     rows = list(csv.DictReader((experiment / "eval" / "train" / "sdf" / "metrics.csv").open()))
     assert len(rows) == 4 and float(rows[0]["chamfer_deepsdf"]) >= 0
@@ -128,7 +132,7 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
     assert {key: json.loads(short.manifest.read_text())["settings"][key] for key in ("input", "tag")} == {"input": "sdf", "tag": "short"}
     assert json.loads(short.manifest.read_text())["settings"]["fit"]["iterations"] == 3
     fits = [*json.loads(sdf.manifest.read_text())["shapes"].values(), *json.loads(short.manifest.read_text())["shapes"].values()]
-    assert all(record["fit_losses"]["final"] < record["fit_losses"]["first"] and "fit_flag" not in record for record in fits)
+    assert all("fit_flag" not in record for record in fits), fits
     assert main(["evaluate", str(copy), "--split", "train", "--no-images", "--quiet"]) == 2  # which one?
     assert "split 'train' has reconstructions from sdf, sdf-short, learned; pass --input" in capsys.readouterr().err
     for name in names:
@@ -206,12 +210,12 @@ def test_fitting_a_local_variant_fits_its_mlp_too():
 
 
 def test_a_diverging_fit_is_flagged_and_a_good_one_is_not(trained, tmp_path, monkeypatch, capsys):
-    """A fit that climbs its loss (Adam maximizing it) ends above its first loss: flagged in reconstruct.json,
+    """A fit that climbs its loss (Adam maximizing it) ends far above its first loss: flagged in reconstruct.json,
     on stderr, in metrics.json and the report. (Fits that are fine are not flagged: the side-by-side test.)"""
     experiment, samples = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     monkeypatch.setattr(torch.optim, "Adam", functools.partial(torch.optim.Adam, maximize=True))
-    assert main(["reconstruct", str(copy), *FAST, "--iterations", "10", "--tag", "wild"]) == 0
+    assert main(["reconstruct", str(copy), *FAST, "--iterations", "20", "--lr", "0.01", "--tag", "wild"]) == 0
     wild = json.loads(ReconstructionLayout(copy, "train", "sdf-wild").manifest.read_text())["shapes"]
     assert all(record["fit_flag"].startswith("diverged: final loss") for record in wild.values()), wild
     assert "warning: " in capsys.readouterr().err
@@ -230,5 +234,7 @@ def test_a_fit_ending_far_above_the_training_loss_is_flagged():
     assert fit_flag(summary, "sdf", 0.04 / TRAINING_LOSS_RATIO * 1.01) is None  # within the ratio
     assert fit_flag(summary, "views", 0.01) is None  # an image loss is not training's loss
     assert fit_flag(summary, "sdf", None) is None  # no training log (an import)
+    assert fit_flag({**summary, "final": 0.6}, "views", None) is None  # a little above the first: a noisy batch
+    assert fit_flag({**summary, "final": 0.7}, "views", None).startswith("diverged: final loss 0.7 is 1.40x the first")
     assert fit_flag({**summary, "final": float("nan")}, "views", None) == "final loss nan is not finite"
     assert fit_flag(None, "learned", 0.01) is None
