@@ -67,6 +67,7 @@ def input_problem(input: str) -> str | None:
 
 
 def check_tag(tag: str) -> str:
+    """``tag`` where it can follow an input in a folder name (:func:`tag_problem`)."""
     if tag_problem(tag):
         raise ValueError(f"bad reconstruction tag {tag!r}: {tag_problem(tag)}")
     return tag
