@@ -50,11 +50,12 @@ def add_parser(commands) -> None:
                         help="--input views: the image terms fitted, comma-separated, of depth, normal and silhouette; "
                         f"the others are left out (default: {','.join(LOSS_TERMS)})")
     fitter.add_argument("--iterations", type=integer(minimum=1), default=fit_defaults.iterations,
-                        help=f"Adam iterations, at least 1; lr drops 10x half-way (default: {fit_defaults.iterations})")
+                        help=f"--input sdf or points: Adam iterations, at least 1; lr drops 10x half-way (--input views: "
+                        f"--schedule) (default: {fit_defaults.iterations})")
     fitter.add_argument("--samples", type=integer(minimum=2, multiple_of=2), default=fit_defaults.samples,
-                        help=f"samples per iteration, half inside and half outside: an even number >= 2 "
+                        help=f"--input sdf or points: samples per iteration, half inside and half outside: an even number >= 2 "
                         f"(default: {fit_defaults.samples})")
-    fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"learning rate, > 0 (default: {fit_defaults.lr:g})")
+    fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"--input sdf or points: learning rate, > 0 (default: {fit_defaults.lr:g})")
     fitter.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                         help="of the fit, and of meshing away from the surface (values near it are fp32); "
                              "auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
