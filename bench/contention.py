@@ -27,7 +27,7 @@ POLICIES = {"unset": None, "PASSIVE": "PASSIVE"}
 
 
 def child(iterations: int) -> None:
-    """One measurement: ms per fit iteration (median of the timed ones), printed as JSON."""
+    """One measurement: ms per fit iteration (the mean over the timed ones), printed as JSON."""
     sys.path.insert(0, str(ROOT))
     import torch
 

@@ -121,6 +121,12 @@ def read_training_log(experiment: Path) -> list[dict]:
     return records
 
 
+def training_losses(experiment: Path) -> list[tuple[int, float]]:
+    """(epoch, loss) of every training record with a numeric loss (clamped L1 plus code regularization)."""
+    return [(record["epoch"], float(record["loss"])) for record in read_training_log(experiment)
+            if isinstance(record.get("loss"), (int, float))]
+
+
 def check_same_network(state: dict, spec: ExperimentSpec, where: Path) -> None:
     """Refuse a checkpoint whose network differs from ``spec``, naming the first differing key."""
     saved = spec_from_dict(state["spec"], str(where)).to_dict()["network"]  # keys added since it was saved take their defaults

@@ -215,12 +215,14 @@ def _baseline(rows: list[Row], experiment: Path | None) -> Row:
 
 
 class Table:
-    """The rows of one comparison, their best values, and each row paired against the baseline."""
+    """The rows of one comparison, their intervals and best values, and each row paired against the baseline."""
 
     def __init__(self, rows: list[Row], baseline: Row, split: str):
         self.rows, self.baseline, self.split = rows, baseline, split
+        members = [member for row in rows for member in [row, *row.seed_rows]]  # the table's rows and each seed's
+        self.intervals = {(id(row), column): row.interval(column) for row in members for column in COLUMNS}
         self.paired = {id(row): {name: paired_difference(row.per_shape[name], baseline.per_shape[name]) for name in PAIRED_METRICS}
-                       for row in (member for row in rows for member in [row, *row.seed_rows]) if row is not baseline}
+                       for row in members if row is not baseline}
         self.bold = {column: self._significantly_best(column) for column in COLUMNS}
 
     def _significantly_best(self, column: tuple[str, str]) -> Row | None:
@@ -243,7 +245,7 @@ class Table:
         value = row.values[column]
         if value is None:
             return "-"
-        interval, spread = row.interval(column), row.seed_spread(column)
+        interval, spread = self.intervals[(id(row), column)], row.seed_spread(column)
         text = (f"{value:.4g}" + (f" \u00b1{spread:.2g}" if spread is not None else "")
                 + (f" [{interval[0]:.4g}, {interval[1]:.4g}]" if interval else ""))
         return f"{bold[0]}{text}{bold[1]}" if self.bold[column] is row else text
@@ -293,7 +295,7 @@ class Table:
         for row in (member for row in self.rows for member in [row, *row.seed_rows]):  # a row of seeds, then each seed's
             values = []
             for column in COLUMNS:
-                interval, spread = row.interval(column) or ("", ""), row.seed_spread(column)
+                interval, spread = self.intervals[(id(row), column)] or ("", ""), row.seed_spread(column)
                 values += ["" if row.values[column] is None else row.values[column], *interval, "" if spread is None else spread]
             paired = []
             for name in PAIRED_METRICS:

@@ -186,10 +186,9 @@ def _thinned(losses: list[float], points: int = 200) -> tuple[list[int], list[fl
 
 
 def _training_loss(experiment: Path) -> dict[str, tuple[list[float], list[float]]]:
-    from sdfrender_model.checkpoint import read_training_log
+    from sdfrender_model.checkpoint import training_losses
 
-    records = read_training_log(experiment)
-    points = [(record["epoch"], record["loss"]) for record in records if isinstance(record.get("loss"), (int, float))]
+    points = training_losses(experiment)
     return {"loss": ([x for x, _ in points], [y for _, y in points])} if points else {}
 
 

@@ -25,10 +25,10 @@ SAMPLE_INPUTS = ("sdf", "points")  # inputs fitted with training's own loss
 
 def training_loss(experiment: Path) -> float | None:
     """The loss of the last epoch in the experiment's training log (None where it has none)."""
-    from sdfrender_model.checkpoint import read_training_log
+    from sdfrender_model.checkpoint import training_losses
 
-    losses = [record["loss"] for record in read_training_log(experiment) if isinstance(record.get("loss"), (int, float))]
-    return float(losses[-1]) if losses and math.isfinite(losses[-1]) else None
+    losses = training_losses(experiment)
+    return losses[-1][1] if losses and math.isfinite(losses[-1][1]) else None
 
 
 def fit_flag(summary: dict | None, kind: str, trained_loss: float | None) -> str | None:

@@ -91,10 +91,15 @@ def input_kind(input: str) -> str:
     return input.partition("-")[0]
 
 
+def input_tag(input: str) -> str:
+    """The tag of reconstruction ``input`` ("" where it has none)."""
+    return input.partition("-")[2]
+
+
 def input_description(input: str) -> str:
     """What reconstruction ``input``'s codes were fitted to, in words."""
-    kind, _, tag = input.partition("-")
-    return INPUT_DESCRIPTIONS[kind] + (f" (tag {tag})" if tag else "")
+    tag = input_tag(input)
+    return INPUT_DESCRIPTIONS[input_kind(input)] + (f" (tag {tag})" if tag else "")
 
 
 def input_order(input: str) -> tuple[int, str]:

@@ -28,7 +28,7 @@ import torch
 from sdfrender.data.dataset_layout import DatasetLayout
 from sdfrender.data.normalization import Normalization
 from sdfrender.experiment.layout import (
-    ReconstructError, ReconstructionLayout, experiment_dataset, input_name, reconstructed_inputs,
+    ReconstructError, ReconstructionLayout, experiment_dataset, input_name, input_tag, reconstructed_inputs,
 )
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
 from sdfrender.utils.folder_lock import exclusive_folder
@@ -80,8 +80,8 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
     trained_loss = training_loss(layout.experiment)
     manifest = _read_manifest(layout)
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
-    if layout.input != source:
-        settings["tag"] = layout.input.partition("-")[2]
+    if input_tag(layout.input):
+        settings["tag"] = input_tag(layout.input)
     if manifest.get("settings", settings) != settings:
         raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
     manifest["settings"] = settings
@@ -116,11 +116,12 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
         with atomic_open(layout.code(shape_id)) as handle:
             torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
         mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
-        flag = fit_flag(loss_summary(losses), source, trained_loss)
+        summary = loss_summary(losses)
+        flag = fit_flag(summary, source, trained_loss)
         if flag:
             record["fit_flag"] = flag
             bar.write(f"warning: {shape_id}: {flag}", file=sys.stderr)
-        record.update(fit_losses=loss_summary(losses), fit_seconds=round(fitted_at - start, 2),
+        record.update(fit_losses=summary, fit_seconds=round(fitted_at - start, 2),
                       mesh_seconds=round(time.perf_counter() - fitted_at, 2),
                       evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
         if mesh.ok:

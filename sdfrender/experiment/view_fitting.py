@@ -172,11 +172,12 @@ def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tenso
     view = attach(sdf, rays.origins, rays.directions, rays.traced, normal_spacing=footprint / 2,
                   silhouette_rays=target_hit if fit.silhouette_weight else torch.zeros_like(target_hit))
     loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
-    for weight, term in ((fit.depth_weight, lambda: depth_loss(view, rays.depth)),
-                         (fit.normal_weight, lambda: normal_loss(view, rays.normals, target_hit)),
-                         (fit.silhouette_weight, lambda: silhouette_loss(view, target_hit))):
-        if weight:
-            loss = loss + weight * term()
+    if fit.depth_weight:
+        loss = loss + fit.depth_weight * depth_loss(view, rays.depth)
+    if fit.normal_weight:
+        loss = loss + fit.normal_weight * normal_loss(view, rays.normals, target_hit)
+    if fit.silhouette_weight:
+        loss = loss + fit.silhouette_weight * silhouette_loss(view, target_hit)
     return loss
 
 

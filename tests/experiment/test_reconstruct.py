@@ -212,7 +212,7 @@ def test_fitting_a_local_variant_fits_its_mlp_too():
 def test_a_diverging_fit_is_flagged_and_a_good_one_is_not(trained, tmp_path, monkeypatch, capsys):
     """A fit that climbs its loss (Adam maximizing it) ends far above its first loss: flagged in reconstruct.json,
     on stderr, in metrics.json and the report. (Fits that are fine are not flagged: the side-by-side test.)"""
-    experiment, samples = trained
+    experiment, _ = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     monkeypatch.setattr(torch.optim, "Adam", functools.partial(torch.optim.Adam, maximize=True))
     assert main(["reconstruct", str(copy), *FAST, "--iterations", "20", "--lr", "0.01", "--tag", "wild"]) == 0
