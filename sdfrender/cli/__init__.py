@@ -21,13 +21,13 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from sdfrender import __version__  # noqa: E402
 from sdfrender.cli import (
-    compare, demo, doctor, evaluate, export, import_experiment, metrics, prepare, query, reconstruct, regress, render, slice,
-    train,
+    compare, demo, doctor, evaluate, export, import_experiment, merge, metrics, prepare, query, reconstruct, regress, render,
+    slice, train,
 )
 from sdfrender.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
 
-COMMANDS = (doctor, prepare, train, import_experiment, reconstruct, evaluate, compare, regress, metrics, render, query, export, demo,
-            slice)
+COMMANDS = (doctor, prepare, train, import_experiment, reconstruct, evaluate, merge, compare, regress, metrics, render, query, export,
+            demo, slice)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from sdfrender.experiment.deepsdf_format import PeerFormatError
     from sdfrender.experiment.layout import ReconstructError
     from sdfrender.experiment.shapes import ShapeNotFound
+    from sdfrender.experiment.shards import ShardError
     from sdfrender.experiment.shipped_default import ShippedModelMissing
     from sdfrender.render.rigs import RigError
     from sdfrender.render.turntable import RenderError
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except (
         ArrayFileError, CheckpointError, CompareError, EnvironmentProblem, FolderBusy, FolderNotWritable, MeshError,
         PeerFormatError, PrepareError, ReconstructError, RegressError, RenderError, RenderSetError, RigError, SampleError, ShapeIdError,
-        ShapeNotFound, ShippedModelMissing, SpecError, SplitError, TrainingError,
+        ShapeNotFound, ShardError, ShippedModelMissing, SpecError, SplitError, TrainingError,
     ) as error:
         print(f"sdfrender {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

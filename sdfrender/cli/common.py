@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -37,13 +38,52 @@ def input_option(what: str) -> dict:
                 "under (e.g. views-1view)")
 
 
-def report_reconstruction(experiment: Path, split: str, manifest: dict) -> int:
-    """Print what a reconstruction of ``split`` did; return its exit status."""
+def shard_option() -> dict:
+    """``add_argument`` keywords of --shard (reconstruct, evaluate)."""
+    from sdfrender.experiment.shards import parse_shard, shard_problem
+    from sdfrender.utils.option_types import checked_text
+
+    return dict(type=lambda text: parse_shard(checked_text(shard_problem, "shard")(text)), metavar="I/N",
+                help="do only shard I of N (0 <= I < N): the split's shapes I, I+N, I+2N, ... (a job array: "
+                "--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); when every shard has ended, 'sdfrender merge' "
+                "combines them. Under torchrun each rank is a shard and rank 0 merges (docs/commands.md)")
+
+
+def merge_command(experiment: Path, split: str) -> str:
+    """The command line that merges the shards of ``split``'s reconstructions and evaluations."""
+    return f"sdfrender merge {shlex.quote(str(experiment))} --split {split}"
+
+
+def run_sharded(requested, work, merge, report, merge_command: str) -> int:
+    """Run ``work(shard)`` as this process's shard (:func:`sdfrender.experiment.shards.process_shard`); under
+    torchrun, once every rank is done, rank 0 runs ``merge()``. ``report(result, shard)`` prints a result
+    (a shard's, or the merged one with the whole shard) and returns the exit status; a --shard run names
+    ``merge_command``, which combines the shards once all have ended."""
+    from sdfrender.experiment.shards import WHOLE, process_shard, torchrun_world, wait_for_every_shard
+
+    with process_shard(requested) as shard:
+        result = work(shard)
+        if torchrun_world() == 1:
+            status = report(result, shard)
+            if not shard.whole:
+                print(f"once every shard of {shard.count} has ended: {merge_command}")
+            return status
+        status = report(result, shard) if shard.index else EXIT_OK
+        wait_for_every_shard()
+        if shard.index == 0:
+            status = report(merge(), WHOLE)
+        wait_for_every_shard()  # torchrun stops every rank when one fails: none ends before the merge has
+        return status
+
+
+def report_reconstruction(experiment: Path, split: str, manifest: dict, shard=None) -> int:
+    """Print what a reconstruction of ``split`` (or of one shard of it) did; return its exit status."""
     from sdfrender.experiment.layout import ReconstructionLayout, input_name
 
     failed = [record["error"] for record in manifest["shapes"].values() if record["status"] != "ok"]
     input = input_name(manifest["settings"]["input"], manifest["settings"].get("tag", ""))
-    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of split {split!r} from {input}, {len(failed)} failed; "
+    part = f"shard {shard} of split {split!r}" if shard and not shard.whole else f"split {split!r}"
+    print(f"reconstructed {len(manifest['shapes']) - len(failed)} shapes of {part} from {input}, {len(failed)} failed; "
           f"in {ReconstructionLayout(Path(experiment), split, input).root}")
     for error in failed:
         print(f"  failed: {error}", file=sys.stderr)

@@ -7,10 +7,11 @@ import sys
 from pathlib import Path
 
 from sdfrender.cli.common import (
-    EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, input_option, report_reconstruction,
+    EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, input_option, merge_command, report_reconstruction,
+    run_sharded, shard_option,
 )
 from sdfrender.data.splits import split_name_argument
-from sdfrender.experiment.layout import ExperimentLayout
+from sdfrender.experiment.layout import ExperimentLayout, chosen_input
 from sdfrender.render.turntable import DEFAULT_EVALUATOR
 
 
@@ -34,14 +35,16 @@ def add_parser(commands) -> None:
     evaluator.add_argument("--evaluator", **evaluator_option(), default=DEFAULT_EVALUATOR,
                            help=f"SDF evaluator of the tracer, as for render (default: {DEFAULT_EVALUATOR})")
     evaluator.add_argument("--rig", default="evaluation", help="views of the image metrics: shipped rig name or rig JSON (default: evaluation)")
+    evaluator.add_argument("--shard", **shard_option())
     evaluator.add_argument("--quiet", action="store_true", help="no progress bars")
     evaluator.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender.eval.evaluate import evaluate
+    from sdfrender.eval.evaluate import evaluate, merge_evaluation
     from sdfrender.experiment.layout import reconstructed_inputs
     from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.experiment.shards import torchrun_world
     from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
     from sdfrender_model.checkpoint import require_checkpoint
@@ -52,22 +55,36 @@ def run(args: argparse.Namespace) -> int:
     load_rig(args.rig)  # a bad rig is refused before any work
     if not args.no_images:
         use_backend("auto")
-    if not reconstructed_inputs(args.experiment, args.split) and args.input in (None, "sdf"):
+    alone = args.shard is None and torchrun_world() == 1
+    if alone and not reconstructed_inputs(args.experiment, args.split) and args.input in (None, "sdf"):
         print(f"evaluate: no reconstructions of split {args.split!r} yet; running 'sdfrender reconstruct' with its "
               "defaults first", file=sys.stderr)
         fit = FitSpec(precision=default_precision())
         manifest = reconstruct(args.experiment, args.split, args.data, "sdf", RECONSTRUCT_RESOLUTION, fit,
                                progress=not args.quiet)
         report_reconstruction(args.experiment, args.split, manifest)
-    report = evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
-                      rig=args.rig, progress=not args.quiet, input=args.input)
-    out = ExperimentLayout(args.experiment).evaluation(args.split, report["input"])
-    print(f"{report['shapes_ok']} shapes of split {args.split!r} from {report['input']} scored, {report['shapes_failed']} "
-          f"failed; {out.metrics}, report: {out.report}")
-    for name, values in report["summary"].items():
-        if values["mean"] is not None:
-            print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
-    for shape_id, entry in report["shapes"].items():
-        if entry["status"] != "ok":
-            print(f"  failed: {entry.get('error') or shape_id}", file=sys.stderr)
-    return EXIT_FAILURES if report["shapes_failed"] or not report["shapes_ok"] else EXIT_OK
+    return run_sharded(
+        args.shard,
+        lambda shard: evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
+                               rig=args.rig, progress=not args.quiet, input=args.input, shard=shard),
+        lambda: merge_evaluation(args.experiment, args.split, chosen_input(args.experiment, args.split, args.input)),
+        lambda report, shard: report_evaluation(args.experiment, args.split, report, shard),
+        merge_command(args.experiment, args.split))
+
+
+def report_evaluation(experiment: Path, split: str, report: dict, shard=None) -> int:
+    """Print what an evaluation of ``split`` (or of one shard of it) found; return its exit status."""
+    out = ExperimentLayout(experiment).evaluation(split, report["input"])
+    failed = [entry.get("error") or shape_id for shape_id, entry in report["shapes"].items() if entry["status"] != "ok"]
+    if shard is not None and not shard.whole:
+        print(f"{len(report['shapes']) - len(failed)} shapes of shard {shard} of split {split!r} from {report['input']} "
+              f"scored, {len(failed)} failed; in {shard.folder(out.root)}")
+    else:
+        print(f"{report['shapes_ok']} shapes of split {split!r} from {report['input']} scored, {report['shapes_failed']} "
+              f"failed; {out.metrics}, report: {out.report}")
+        for name, values in report["summary"].items():
+            if values["mean"] is not None:
+                print(f"  {name:<24} mean {values['mean']:.4f}  median {values['median']:.4f}")
+    for error in failed:
+        print(f"  failed: {error}", file=sys.stderr)
+    return EXIT_FAILURES if failed or not report["shapes"] else EXIT_OK

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, report_reconstruction
+from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, merge_command, report_reconstruction, run_sharded, shard_option
 from sdfrender.data.splits import split_name_argument
 from sdfrender.experiment.layout import tag_problem
 from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, schedule_levels
@@ -67,6 +67,7 @@ def add_parser(commands) -> None:
                         help="write to EXP/reconstructions/<split>/<input>-<TAG>/ instead, so fits of one input with other "
                         "settings sit beside it (e.g. --input views --views 1 --tag 1view; evaluate and compare then take "
                         "--input views-1view): lower-case letters, digits, '_' and '.'")
+    fitter.add_argument("--shard", **shard_option())
     fitter.add_argument("--quiet", action="store_true", help="no progress bar")
     fitter.set_defaults(run=run)
 
@@ -85,7 +86,8 @@ def _schedule_problem(text) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender.experiment.reconstruct import reconstruct
+    from sdfrender.experiment.layout import ReconstructionLayout, input_name
+    from sdfrender.experiment.reconstruct import merge_reconstruction, reconstruct
     from sdfrender.render.rigs import load_rig
     from sdfrender_model.field import default_precision
 
@@ -103,6 +105,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
                       precision=precision)
-    manifest = reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit,
-                           args.original_frame, progress=not args.quiet, tag=args.tag or "")
-    return report_reconstruction(args.experiment, args.split, manifest)
+    layout = ReconstructionLayout(args.experiment, args.split, input_name(args.input, args.tag or ""))
+    return run_sharded(
+        args.shard,
+        lambda shard: reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit, args.original_frame,
+                                  progress=not args.quiet, tag=args.tag or "", shard=shard),
+        lambda: merge_reconstruction(layout),
+        lambda manifest, shard: report_reconstruction(args.experiment, args.split, manifest, shard),
+        merge_command(args.experiment, args.split))

@@ -13,7 +13,10 @@ failures included),
 ``metrics.csv`` (one row per shape) and ``report.html``
 (:mod:`sdfrender.eval.report`). A shape whose files are missing or unreadable
 fails alone, with its reason; the three outputs are all made before any is
-written, so a run that stops leaves the previous complete set.
+written, so a run that stops leaves the previous complete set. Shards of one
+evaluation (``--shard``, torchrun) score their shapes side by side, each into
+``shards/<I>-of-<N>/metrics.json``, and :func:`merge_evaluation` writes the
+three outputs from them.
 """
 
 from __future__ import annotations
@@ -29,10 +32,11 @@ from sdfrender.data.surface_samples import read_surface
 from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
 from sdfrender.eval.report import report_page
 from sdfrender.experiment.layout import EvaluationLayout, ReconstructError, ReconstructionLayout, chosen_input, experiment_dataset
+from sdfrender.experiment.shards import WHOLE, Shard, remove_shard_folders, shard_folders
 from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.render.rigs import load_rig
 from sdfrender.utils.atomic_io import atomic_open, write_json
-from sdfrender.utils.folder_lock import exclusive_folder
+from sdfrender.utils.folder_lock import exclusive_folder, shared_folder
 
 CONVENTIONS = {
     "frame": "unit-sphere frame of each ground-truth shape (DeepSDF normalization)",
@@ -50,51 +54,114 @@ CONVENTIONS = {
 
 def evaluate(experiment: Path, split: str, data: Path | None = None, points: int = 30000, seed: int = 0,
              images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True,
-             input: str | None = None) -> dict:
-    """Score the reconstructions of ``split`` from ``input`` (None: the only input it has)."""
+             input: str | None = None, shard: Shard = WHOLE) -> dict:
+    """Score the reconstructions of ``split`` from ``input`` (None: the only input it has); return metrics.json's
+    content. A shard (:mod:`sdfrender.experiment.shards`) scores its shapes alone, into its shard folder's
+    metrics.json (settings and shapes, no summary); :func:`merge_evaluation` makes the outputs of the shards."""
     input = chosen_input(Path(experiment), split, input)
     layout = ReconstructionLayout(Path(experiment), split, input)
-    try:
-        manifest = json.loads(layout.manifest.read_text())
-        reconstructions = manifest["shapes"]
-        if not isinstance(reconstructions, dict):
-            raise TypeError
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
+    manifest = _reconstruct_manifest(layout)
+    reconstructions = manifest["shapes"]
     if images and layout.kind == "views" and rig == _fitting_rig(manifest):
         raise ReconstructError(f"{layout.manifest}: the codes were fitted to rig {rig!r}; image metrics over the views "
                                "a fit saw would flatter it: pass another --rig (default: evaluation)")
     dataset = experiment_dataset(experiment, data)
-    if images:
-        rig_used = load_rig(rig)  # a bad rig is refused before any work
+    rig_used = load_rig(rig) if images else None  # a bad rig is refused before any work
+    settings = {"points": points, "seed": seed, "images": {"rig": rig, "evaluator": evaluator} if images else None}
     out = EvaluationLayout(Path(experiment), split, input)
-    with exclusive_folder(out.root, "evaluate"):
+    score = (layout, out, dataset, reconstructions, points, seed, evaluator, rig_used, progress)
+    if shard.whole:
+        with exclusive_folder(out.root, "evaluate"):
+            report = _write_outputs(layout, out, reconstructions, _score_shapes(sorted(reconstructions), *score), settings)
+            remove_shard_folders(out.root)  # superseded by this run
+            return report
+    command = f"evaluate --shard {shard}"
+    with shared_folder(out.root, command), exclusive_folder(shard.folder(out.root), command):
+        records = {"split": split, "input": input, "settings": settings,
+                   "shapes": _score_shapes(shard.shapes(sorted(reconstructions)), *score)}
+        write_json(shard.folder(out.root) / out.metrics.name, records)
+        return records
+
+
+def merge_evaluation(experiment: Path, split: str, input: str) -> dict:
+    """The outputs of an evaluation from its shards' records, which must have scored every reconstructed shape
+    with the same settings; the shard folders are removed once the outputs are written. Returns metrics.json's content."""
+    layout, out = ReconstructionLayout(Path(experiment), split, input), EvaluationLayout(Path(experiment), split, input)
+    reconstructions = _reconstruct_manifest(layout)["shapes"]
+    with exclusive_folder(out.root, "merge"):
+        records = [(folder / out.metrics.name, _shard_records(folder / out.metrics.name)) for folder in shard_folders(out.root)
+                   if (folder / out.metrics.name).is_file()]
+        if not records:
+            raise ReconstructError(f"{out.root}: no evaluation shards to merge")
         shapes = {}
-        for shape_id, record in sorted(reconstructions.items()):
-            if not isinstance(record, dict) or record.get("status") != "ok":
-                error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
-                shapes[shape_id] = {"status": "failed", "error": error}
-                continue
-            try:
-                shapes[shape_id] = {"status": "ok", **mesh_scores(layout.mesh(shape_id), dataset.surface(shape_id), points, seed)}
-            except (OSError, ValueError) as error:  # MeshError, ShapeIdError: this shape alone fails
-                shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
-        if images:
-            _add_image_metrics(layout, out, dataset, shapes, evaluator, rig_used, progress)
-        curves = _add_fits(layout, out, shapes, reconstructions)
-        scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
-        names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
-        summary = {name: _summary([entry[name] for entry in scored]) for name in names}
-        report = {"split": split, "input": input, "conventions": CONVENTIONS, "shapes_ok": len(scored),
-                  "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
-        if images:
-            report["images"] = {"rig": rig, "evaluator": evaluator}  # what the image metrics were traced with
-        page = report_page(Path(experiment), report, curves)  # made first: a failure here leaves the old outputs
-        write_json(out.metrics, report)
-        with atomic_open(out.table, "w") as handle:
-            handle.write(_csv(shapes))
-        with atomic_open(out.report, "w") as handle:
-            handle.write(page)
+        for path, shard_records in records:
+            if shard_records["settings"] != records[0][1]["settings"]:
+                raise ReconstructError(f"{path}: scored with other settings than {records[0][0]}; evaluate the split again")
+            shapes.update(shard_records["shapes"])
+        missing = sorted(set(reconstructions) - set(shapes))
+        if missing:
+            raise ReconstructError(f"{out.root}: its shards scored {len(reconstructions) - len(missing)} of the "
+                                   f"{len(reconstructions)} reconstructed shapes ({missing[0]} is in none); run the "
+                                   "missing shards, then merge")
+        report = _write_outputs(layout, out, reconstructions, dict(sorted(shapes.items())), records[0][1]["settings"])
+        remove_shard_folders(out.root)
+    return report
+
+
+def _reconstruct_manifest(layout: ReconstructionLayout) -> dict:
+    try:
+        manifest = json.loads(layout.manifest.read_text())
+        if not isinstance(manifest["shapes"], dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
+    return manifest
+
+
+def _shard_records(path: Path) -> dict:
+    try:
+        records = json.loads(path.read_text())
+        if not isinstance(records["shapes"], dict) or not isinstance(records["settings"], dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ReconstructError(f"{path}: unreadable shard records; delete it and run its shard again") from None
+    return records
+
+
+def _score_shapes(shape_ids, layout, out, dataset, reconstructions, points, seed, evaluator, rig, progress) -> dict:
+    """The metrics of ``shape_ids`` (image metrics over ``rig``, none where it is None), or each one's failure."""
+    shapes = {}
+    for shape_id in shape_ids:
+        record = reconstructions[shape_id]
+        if not isinstance(record, dict) or record.get("status") != "ok":
+            error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
+            shapes[shape_id] = {"status": "failed", "error": error}
+            continue
+        try:
+            shapes[shape_id] = {"status": "ok", **mesh_scores(layout.mesh(shape_id), dataset.surface(shape_id), points, seed)}
+        except (OSError, ValueError) as error:  # MeshError, ShapeIdError: this shape alone fails
+            shapes[shape_id] = {"status": "failed", "error": f"{shape_id}: {error}"}
+    if rig is not None:
+        _add_image_metrics(layout, out, dataset, shapes, evaluator, rig, progress)
+    return shapes
+
+
+def _write_outputs(layout: ReconstructionLayout, out: EvaluationLayout, reconstructions: dict, shapes: dict, settings: dict) -> dict:
+    """metrics.json, metrics.csv and report.html of the scored ``shapes``; returns metrics.json's content."""
+    curves = _add_fits(layout, out, shapes, reconstructions)
+    scored = [entry for entry in shapes.values() if entry["status"] == "ok"]
+    names = [name for name in (*METRIC_NAMES, *IMAGE_METRIC_NAMES) if scored and name in scored[0]]
+    summary = {name: _summary([entry[name] for entry in scored]) for name in names}
+    report = {"split": layout.split, "input": layout.input, "conventions": CONVENTIONS, "shapes_ok": len(scored),
+              "shapes_failed": len(shapes) - len(scored), "summary": summary, "shapes": shapes}
+    if settings["images"]:
+        report["images"] = settings["images"]  # what the image metrics were traced with
+    page = report_page(layout.experiment, report, curves)  # made first: a failure here leaves the old outputs
+    write_json(out.metrics, report)
+    with atomic_open(out.table, "w") as handle:
+        handle.write(_csv(shapes))
+    with atomic_open(out.report, "w") as handle:
+        handle.write(page)
     return report
 
 

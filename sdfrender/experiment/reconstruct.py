@@ -12,7 +12,9 @@ iteration of the best, a ``fit_flag`` where the fit looks wrong
 (:mod:`sdfrender.experiment.fit_diagnostics`), seconds for fit and mesh, SDF evaluations used by
 meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
-an interrupted run are removed. One process writes a split's folder at a time.
+an interrupted run are removed. One process writes a split's folder at a time, or the shards of one
+run side by side (:mod:`sdfrender.experiment.shards`): each writes its records into its shard folder,
+and :func:`merge_reconstruction` folds them into ``reconstruct.json`` (a whole run does that first).
 """
 
 from __future__ import annotations
@@ -30,14 +32,15 @@ from sdfrender.data.normalization import Normalization
 from sdfrender.experiment.layout import (
     ReconstructError, ReconstructionLayout, experiment_dataset, input_name, input_tag, reconstructed_inputs,
 )
+from sdfrender.experiment.shards import WHOLE, Shard, remove_shard_folders, shard_folders
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
-from sdfrender.utils.folder_lock import exclusive_folder
+from sdfrender.utils.folder_lock import exclusive_folder, shared_folder
 
 
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
-                fit, original_frame: bool = False, progress: bool = True, tag: str = "") -> dict:
-    """Fit and mesh every shape of ``split`` to ``source`` (one of RECONSTRUCTION_INPUTS), into the input folder
-    named by ``source`` and ``tag``; return the manifest."""
+                fit, original_frame: bool = False, progress: bool = True, tag: str = "", shard: Shard = WHOLE) -> dict:
+    """Fit and mesh every shape of ``split`` (of ``shard``) to ``source`` (one of RECONSTRUCTION_INPUTS), into the
+    input folder named by ``source`` and ``tag``; return the manifest (a shard's: its own shapes)."""
     from sdfrender_model.checkpoint import load_trained
 
     trained = model, trained_ids, spec = load_trained(experiment)
@@ -58,15 +61,58 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
                                f"was not trained on, e.g. {', '.join(untrained[:3])}")
     reconstructed_inputs(experiment, split)  # refuses a split folder of the layout without input folders
     layout = ReconstructionLayout(Path(experiment), split, input_name(source, tag))
-    with exclusive_folder(layout.root, "reconstruct"):
-        for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
-            temporary.unlink()
-        return _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress, targets)
+    run = (layout, dataset, trained, source, resolution, fit, original_frame, progress, targets)
+    if shard.whole:
+        with exclusive_folder(layout.root, "reconstruct"):
+            _merge_shards(layout)
+            return _reconstruct_shapes(layout.manifest, shape_ids, *run)
+    command = f"reconstruct --shard {shard}"
+    with shared_folder(layout.root, command), exclusive_folder(shard.folder(layout.root), command):
+        return _reconstruct_shapes(shard.folder(layout.root) / layout.manifest.name, shard.shapes(shape_ids), *run)
 
 
-def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution, fit, original_frame, progress, targets) -> dict:
-    """``targets``: where the views come from the user's images, each shape's ``views_at`` (else the views
-    are rendered from the dataset's meshes)."""
+def merge_reconstruction(layout: ReconstructionLayout) -> dict:
+    """Fold the records of the shards of ``layout``'s folder into its reconstruct.json; return the merged manifest."""
+    with exclusive_folder(layout.root, "merge"):
+        return _merge_shards(layout)
+
+
+def _merge_shards(layout: ReconstructionLayout) -> dict:
+    """:func:`merge_reconstruction` with the folder's exclusive lock held: the records of every shard and of
+    reconstruct.json in one manifest (a shape's successful record over a failed one), the shard folders
+    and stale temporaries removed."""
+    manifests = _every_manifest(layout)
+    merged = manifests[0] if layout.manifest.is_file() else {"shapes": {}}
+    if len(manifests) > layout.manifest.is_file():  # shards have records
+        shapes = {}
+        for manifest in manifests:
+            for shape_id, record in manifest["shapes"].items():
+                if shapes.get(shape_id, {}).get("status") != "ok" or record.get("status") == "ok":
+                    shapes[shape_id] = record
+        merged = {"settings": manifests[0].get("settings"), "shapes": dict(sorted(shapes.items()))}
+        write_json(layout.manifest, merged)
+    remove_shard_folders(layout.root)
+    for temporary in stale_temporaries(layout.root, ReconstructionLayout.SUBFOLDERS, (layout.manifest.name,)):
+        temporary.unlink()
+    return merged
+
+
+def _every_manifest(layout: ReconstructionLayout) -> list[dict]:
+    """reconstruct.json and each shard's records, those that exist; refuses records made with other settings."""
+    paths = [layout.manifest, *(folder / layout.manifest.name for folder in shard_folders(layout.root))]
+    manifests = [(path, _read_manifest(path)) for path in paths if path.is_file()]
+    for path, manifest in manifests[1:]:
+        if manifest.get("settings") != manifests[0][1].get("settings"):
+            raise ReconstructError(f"{path}: reconstructions with other settings than {manifests[0][0]} "
+                                   f"({manifest.get('settings')}); delete one of them")
+    return [manifest for _, manifest in manifests]
+
+
+def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, source, resolution, fit, original_frame, progress,
+                        targets) -> dict:
+    """Reconstruct ``shape_ids`` into ``layout``, recording each in the manifest ``records`` (reconstruct.json, or
+    a shard's), skipping those any manifest of the folder records as done. ``targets``: where the views come from
+    the user's images, each shape's ``views_at`` (else the views are rendered from the dataset's meshes)."""
     from tqdm import tqdm
 
     from sdfrender.experiment.fit_diagnostics import fit_flag, training_loss
@@ -78,17 +124,20 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
 
     model, trained_ids, spec = trained
     trained_loss = training_loss(layout.experiment)
-    manifest = _read_manifest(layout)
+    manifest = _read_manifest(records) if records.is_file() else {"shapes": {}}
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
     if input_tag(layout.input):
         settings["tag"] = input_tag(layout.input)
-    if manifest.get("settings", settings) != settings:
-        raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({manifest['settings']}); delete it first")
+    done = {}
+    for other in _every_manifest(layout):
+        if other.get("settings", settings) != settings:
+            raise ReconstructError(f"{layout.root} holds reconstructions with other settings ({other['settings']}); delete it first")
+        done.update((shape_id, record) for shape_id, record in other["shapes"].items() if record.get("status") == "ok")
     manifest["settings"] = settings
     precision = fit.precision if isinstance(fit, FitSpec) else default_precision()  # view fits and learned codes have none
     bar = tqdm(shape_ids, desc=f"reconstruct {layout.split} ({layout.input})", unit="shape", disable=not progress, file=sys.stderr)
     for shape_id in bar:
-        if manifest["shapes"].get(shape_id, {}).get("status") == "ok" and layout.mesh(shape_id).is_file():
+        if shape_id in done and layout.mesh(shape_id).is_file():
             continue
         record = {"status": "ok"}
         start = time.perf_counter()
@@ -101,7 +150,7 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
         except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
             manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
             bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
-            write_json(layout.manifest, manifest)
+            write_json(records, manifest)
             continue
         if source == "views":
             views_at = targets[shape_id] if targets is not None else _mesh_views(dataset.mesh(shape_id), fit)
@@ -132,20 +181,18 @@ def _reconstruct_shapes(layout, dataset, shape_ids, trained, source, resolution,
             record.update(status="failed", error=f"{shape_id}: {mesh.message}")
             bar.write(f"error: {record['error']}", file=sys.stderr)
         manifest["shapes"][shape_id] = record
-        write_json(layout.manifest, manifest)
+        write_json(records, manifest)
     return manifest
 
 
-def _read_manifest(layout: ReconstructionLayout) -> dict:
-    """The split's ``reconstruct.json`` (empty where there is none yet)."""
-    if not layout.manifest.is_file():
-        return {"shapes": {}}
+def _read_manifest(path: Path) -> dict:
+    """A ``reconstruct.json`` (the split's, or a shard's records)."""
     try:
-        manifest = json.loads(layout.manifest.read_text())
-        if not isinstance(manifest.get("shapes"), dict):
+        manifest = json.loads(path.read_text())
+        if not isinstance(manifest.get("shapes"), dict) or not all(isinstance(record, dict) for record in manifest["shapes"].values()):
             raise TypeError
     except (OSError, ValueError, TypeError, AttributeError):
-        raise ReconstructError(f"{layout.manifest}: unreadable manifest; delete {layout.root} to reconstruct the split again") from None
+        raise ReconstructError(f"{path}: unreadable manifest; delete it to reconstruct its shapes again") from None
     return manifest
 
 

@@ -5,6 +5,9 @@ A command that writes a folder holds an exclusive ``flock`` on
 process ends, however it ends (kill -9 and the OOM killer included), so a
 crashed run never leaves a folder locked; the file stays behind, holding the
 last writer's command and pid for the message. Readers take no lock.
+The shards of one command (``--shard``, the ranks of a torchrun) write one
+folder together: each holds a shared lock, which excludes an exclusive writer
+(a whole run, a merge) but not the other shards.
 POSIX only (``fcntl``), as sdfrender is.
 """
 
@@ -28,9 +31,18 @@ class FolderNotWritable(RuntimeError):
     """The output folder cannot be created or written."""
 
 
-@contextmanager
-def exclusive_folder(folder: Path, command: str) -> Iterator[Path]:
+def exclusive_folder(folder: Path, command: str):
     """Create ``folder`` if needed and hold its lock for the ``with`` block; yield the folder."""
+    return _locked_folder(folder, command, fcntl.LOCK_EX)
+
+
+def shared_folder(folder: Path, command: str):
+    """As :func:`exclusive_folder`, but other shared holders (the other shards) may hold it too."""
+    return _locked_folder(folder, command, fcntl.LOCK_SH)
+
+
+@contextmanager
+def _locked_folder(folder: Path, command: str, mode: int) -> Iterator[Path]:
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -41,7 +53,7 @@ def exclusive_folder(folder: Path, command: str) -> Iterator[Path]:
         raise FolderNotWritable(f"{folder}: cannot write here ({error.strerror or error})") from None
     try:
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(handle, mode | fcntl.LOCK_NB)
         except OSError as error:
             if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise

@@ -17,24 +17,13 @@ import sdfrender_model.meshing
 from sdfrender.cli import main
 from sdfrender.data.normalization import Normalization
 from sdfrender.eval.mesh_metrics import METRIC_NAMES
-from sdfrender.experiment.layout import EvaluationLayout, ReconstructionLayout, record_dataset
+from sdfrender.experiment.layout import EvaluationLayout, ReconstructionLayout
 from sdfrender_model.checkpoint import load_trained
 from sdfrender_model.fitting import FitSpec, fit_shape, surface_point_samples
 from sdfrender_model.network import SDFNetwork
 from sdfrender_model.spec import spec_from_dict
-from sdfrender_model.training import train
-from tests.tiny_models import quiet, spec
 
 FAST = ["--iterations", "40", "--resolution", "32", "--quiet", "--split", "train"]
-
-
-@pytest.fixture(scope="module")
-def trained(four_shapes, tmp_path_factory):
-    samples, layout = four_shapes
-    experiment = tmp_path_factory.mktemp("experiment")
-    train(spec(training={"epochs": 60}), samples, experiment, quiet())
-    record_dataset(experiment, layout.root, "train")
-    return experiment, samples
 
 
 def test_fitting_a_code_lowers_the_loss_and_leaves_the_network_alone(trained):

@@ -1,0 +1,142 @@
+"""Which shapes of a split this process does, when several processes share one: ``--shard I/N`` or a torchrun.
+
+Shard ``I`` of ``N`` (``0 <= I < N``) takes the split's shapes at positions
+``I, I + N, I + 2N, ...`` of the split's own order: deterministic, and every
+shard gets a mix of the split's classes. Under ``torchrun`` rank ``r`` of a
+world of ``W`` processes is shard ``r/W``; the ranks meet at a barrier
+(torch.distributed, gloo) before rank 0 merges what they wrote. A job array
+(SLURM's ``--array``, a shell loop) passes ``--shard $I/$N`` to each job and
+runs ``sdfrender merge`` when every job has ended.
+
+Each shard writes its own records into ``<output>/shards/<I>-of-<N>/``, holding a shared lock
+on the output folder (:func:`~sdfrender.utils.folder_lock.shared_folder`) and an exclusive one on
+its shard folder, so shards run side by side, a shard never runs twice at once, and a merge
+(exclusive on the output folder) waits for none of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import os
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+SHARDS_FOLDER = "shards"
+# a barrier waits for the slowest rank's shapes, which at ShapeNet size may take a day
+BARRIER_TIMEOUT = datetime.timedelta(days=7)
+_SHARD_TEXT = re.compile(r"(\d{1,6})/(\d{1,6})")
+_SHARD_FOLDER = re.compile(r"(\d{1,6})-of-(\d{1,6})")
+
+
+class ShardError(RuntimeError):
+    """Shards that cannot be run or merged, with a one-line message."""
+
+
+@dataclass(frozen=True)
+class Shard:
+    index: int
+    count: int
+
+    def __post_init__(self):
+        if not (self.count >= 1 and 0 <= self.index < self.count):
+            raise ShardError(f"bad shard {self.index}/{self.count}: expected I/N with 0 <= I < N")
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+    @property
+    def whole(self) -> bool:
+        """Whether this one process does every shape."""
+        return self.count == 1
+
+    def shapes(self, shape_ids: list[str]) -> list[str]:
+        """This shard's shapes of ``shape_ids`` (positions index, index + count, ...)."""
+        return list(shape_ids[self.index::self.count])
+
+    def folder(self, output: Path) -> Path:
+        """Where this shard writes its records in the output folder ``output``."""
+        return Path(output) / SHARDS_FOLDER / f"{self.index}-of-{self.count}"
+
+
+WHOLE = Shard(0, 1)
+
+
+def shard_problem(text: str) -> str | None:
+    """Why ``text`` names no shard (``I/N``, 0 <= I < N), or None where it names one."""
+    match = _SHARD_TEXT.fullmatch(text)
+    if not match or not int(match[2]) >= 1 or not int(match[1]) < int(match[2]):
+        return "I/N with 0 <= I < N, e.g. 0/4 for the first of 4 (SLURM: $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT)"
+    return None
+
+
+def parse_shard(text: str) -> Shard:
+    index, count = text.split("/")
+    return Shard(int(index), int(count))
+
+
+def shard_folders(output: Path) -> list[Path]:
+    """The shard folders in the output folder ``output``, in order (index, then count)."""
+    folder = Path(output) / SHARDS_FOLDER
+    found = [child for child in folder.iterdir() if _SHARD_FOLDER.fullmatch(child.name) and child.is_dir()] \
+        if folder.is_dir() else []
+    return sorted(found, key=lambda child: tuple(int(part) for part in _SHARD_FOLDER.fullmatch(child.name).groups()))
+
+
+def remove_shard_folders(output: Path) -> None:
+    """Delete the shard records of ``output`` (after a merge has taken them in, under the output's exclusive lock)."""
+    for folder in shard_folders(output):
+        shutil.rmtree(folder)
+    with contextlib.suppress(OSError):
+        (Path(output) / SHARDS_FOLDER).rmdir()
+
+
+def torchrun_world() -> int:
+    """The number of processes of the torchrun this process is in (1 outside torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def torchrun_rank() -> int:
+    return int(os.environ.get("RANK", "0"))
+
+
+@contextlib.contextmanager
+def process_shard(requested: Shard | None) -> Iterator[Shard]:
+    """The shard of this process for a ``with`` block: ``requested`` (``--shard``), or under torchrun the rank's,
+    with the ranks' process group open and the threads of each process set to its share of the node's cores
+    (so N processes do not oversubscribe them). --shard and torchrun together are refused."""
+    world = torchrun_world()
+    if world == 1:
+        yield requested or WHOLE
+        return
+    if requested is not None:
+        raise ShardError("--shard under torchrun: the ranks are the shards already; leave --shard out")
+    import torch.distributed as dist
+
+    _share_cores(int(os.environ.get("LOCAL_WORLD_SIZE", world)))
+    dist.init_process_group("gloo", timeout=BARRIER_TIMEOUT)
+    try:
+        yield Shard(dist.get_rank(), dist.get_world_size())
+    finally:
+        dist.destroy_process_group()
+
+
+def wait_for_every_shard() -> None:
+    """Under torchrun: return once every rank has reached this point (their shapes done); else at once."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def _share_cores(processes: int) -> None:
+    """torch's and Dr.Jit's threads: this process's share of the cores it may run on."""
+    import drjit as dr
+    import torch
+
+    threads = max(1, len(os.sched_getaffinity(0)) // processes)
+    torch.set_num_threads(threads)
+    dr.set_thread_count(threads)
