@@ -61,12 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     from sdfrender.experiment.deepsdf_format import PeerFormatError
     from sdfrender.experiment.layout import ReconstructError
     from sdfrender.experiment.shapes import ShapeNotFound
-    from sdfrender.experiment.shards import ShardError
     from sdfrender.experiment.shipped_default import ShippedModelMissing
     from sdfrender.render.rigs import RigError
     from sdfrender.render.turntable import RenderError
     from sdfrender.utils.folder_lock import FolderBusy, FolderNotWritable
     from sdfrender.utils.llvm_backend import EnvironmentProblem
+    from sdfrender.utils.shards import ShardError
     from sdfrender_model.array_files import ArrayFileError
     from sdfrender_model.checkpoint import CheckpointError
     from sdfrender_model.samples import SampleError

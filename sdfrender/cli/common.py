@@ -38,15 +38,16 @@ def input_option(what: str) -> dict:
                 "under (e.g. views-1view)")
 
 
-def shard_option() -> dict:
-    """``add_argument`` keywords of --shard (reconstruct, evaluate)."""
-    from sdfrender.experiment.shards import parse_shard, shard_problem
+def shard_option(items: str = "the split's shapes", merge: str = "'sdfrender merge' combines them") -> dict:
+    """``add_argument`` keywords of --shard (reconstruct, evaluate, render, regress): ``items`` is what the
+    shards share, ``merge`` what combines them."""
     from sdfrender.utils.option_types import checked_text
+    from sdfrender.utils.shards import parse_shard, shard_problem
 
     return dict(type=lambda text: parse_shard(checked_text(shard_problem, "shard")(text)), metavar="I/N",
-                help="do only shard I of N (0 <= I < N): the split's shapes I, I+N, I+2N, ... (a job array: "
-                "--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); when every shard has ended, 'sdfrender merge' "
-                "combines them. Under torchrun each rank is a shard and rank 0 merges (docs/commands.md)")
+                help=f"do only shard I of N (0 <= I < N): {items} I, I+N, I+2N, ... (a job array: "
+                f"--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); when every shard has ended, {merge}. "
+                "Under torchrun each rank is a shard and rank 0 merges (docs/commands.md)")
 
 
 def merge_command(experiment: Path, split: str) -> str:
@@ -55,11 +56,11 @@ def merge_command(experiment: Path, split: str) -> str:
 
 
 def run_sharded(requested, work, merge, report, merge_command: str) -> int:
-    """Run ``work(shard)`` as this process's shard (:func:`sdfrender.experiment.shards.process_shard`); under
+    """Run ``work(shard)`` as this process's shard (:func:`sdfrender.utils.shards.process_shard`); under
     torchrun, once every rank is done, rank 0 runs ``merge()``. ``report(result, shard)`` prints a result
     (a shard's, or the merged one with the whole shard) and returns the exit status; a --shard run names
     ``merge_command``, which combines the shards once all have ended."""
-    from sdfrender.experiment.shards import WHOLE, process_shard, torchrun_world, wait_for_every_shard
+    from sdfrender.utils.shards import WHOLE, process_shard, torchrun_world, wait_for_every_shard
 
     with process_shard(requested) as shard:
         result = work(shard)

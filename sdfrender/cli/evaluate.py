@@ -44,9 +44,9 @@ def run(args: argparse.Namespace) -> int:
     from sdfrender.eval.evaluate import evaluate, merge_evaluation
     from sdfrender.experiment.layout import reconstructed_inputs
     from sdfrender.experiment.reconstruct import reconstruct
-    from sdfrender.experiment.shards import torchrun_world
     from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
+    from sdfrender.utils.shards import torchrun_world
     from sdfrender_model.checkpoint import require_checkpoint
     from sdfrender_model.field import default_precision
     from sdfrender_model.fitting import FitSpec

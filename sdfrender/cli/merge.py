@@ -1,4 +1,4 @@
-"""``sdfrender merge``: the shards of a split's reconstructions and evaluations combined (sdfrender.experiment.shards)."""
+"""``sdfrender merge``: the shards of a split's reconstructions and evaluations, and of a regress run, combined (sdfrender.utils.shards)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from sdfrender.data.splits import split_name_argument
 
 def add_parser(commands) -> None:
     merger = commands.add_parser(
-        "merge", help="combine what 'reconstruct --shard' and 'evaluate --shard' wrote into the split's outputs",
+        "merge", help="combine what 'reconstruct', 'evaluate' and 'regress' wrote with --shard into their outputs",
         description="Once 'reconstruct --shard I/N' (or 'evaluate --shard I/N') has ended for every I, fold the shards' "
         "records into the split's reconstruct.json (and write its metrics.json, metrics.csv and report.html), for each "
-        "input of the split that has shards; the shard folders are then removed. Refused while a shard still runs, and "
+        "input of the split that has shards; the shard folders are then removed. Without --input it also sums up the "
+        "shards of 'regress --shard I/N' (exit 1 where a shape changed). Refused while a shard still runs, and "
         "for an evaluation whose shards miss a reconstructed shape. Under torchrun, rank 0 merges by itself.",
     )
     merger.add_argument("experiment", type=Path, help="experiment folder the shards wrote into")
@@ -27,10 +28,12 @@ def add_parser(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from sdfrender.cli.common import report_reconstruction
     from sdfrender.cli.evaluate import report_evaluation
+    from sdfrender.cli.regress import report_regression
     from sdfrender.eval.evaluate import merge_evaluation
+    from sdfrender.eval.regress import merge_regression
     from sdfrender.experiment.layout import ExperimentLayout, ReconstructError, input_order, input_problem
     from sdfrender.experiment.reconstruct import merge_reconstruction
-    from sdfrender.experiment.shards import shard_folders
+    from sdfrender.utils.shards import shard_folders
 
     experiment = ExperimentLayout(args.experiment)
 
@@ -41,10 +44,13 @@ def run(args: argparse.Namespace) -> int:
     reconstructions = sharded(args.experiment / "reconstructions" / args.split)
     evaluations = sharded(args.experiment / "eval" / args.split)
     inputs = sorted((reconstructions | evaluations) & ({args.input} if args.input else reconstructions | evaluations), key=input_order)
-    if not inputs:
+    regression = not args.input and bool(shard_folders(experiment.regress))
+    if not inputs and not regression:
         raise ReconstructError(f"{args.experiment}: no shards of split {args.split!r}" + (f" from input {args.input!r}" if args.input else "")
-                               + " to merge; run 'reconstruct --shard I/N' or 'evaluate --shard I/N' first")
+                               + " to merge; run 'reconstruct --shard I/N', 'evaluate --shard I/N' or 'regress --shard I/N' first")
     status = EXIT_OK
+    if regression:
+        status = report_regression(args.experiment, merge_regression(args.experiment), update=False)
     for input in inputs:
         if input in reconstructions:
             manifest = merge_reconstruction(experiment.reconstructions(args.split, input))

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, evaluator_option
+from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, evaluator_option, run_sharded, shard_option
 from sdfrender.data.shape_ids import shape_id_argument
 from sdfrender.experiment.layout import ExperimentLayout
 
@@ -27,25 +28,37 @@ def add_parser(commands) -> None:
                        help="SDF evaluator of the tracer; the references record the one they were made with, and a run "
                        "with another is refused until --update replaces them (default: torch, the same on every CPU)")
     guard.add_argument("--rig", default="regression", help="shipped rig name or rig JSON (default: regression)")
+    guard.add_argument("--shard", **shard_option("the shapes", "'sdfrender merge EXP' sums up what they found"))
     guard.add_argument("--quiet", action="store_true", help="no progress bar")
     guard.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender.eval.regress import regress
+    from sdfrender.eval.regress import merge_regression, regress
     from sdfrender.render.backend import use_backend
 
     use_backend("auto")
-    result = regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet)
-    for comparison in result.comparisons:
-        if not comparison.passed:
-            print(comparison.summary())
-            if comparison.name in result.pages:
-                print(f"  diff page: {result.pages[comparison.name]}")
-    references = ExperimentLayout(args.experiment).references
-    if result.stored:
-        print(f"stored references of {len(result.stored)} shapes in {references}")
-    if args.update or not result.comparisons:
+    return run_sharded(
+        args.shard,
+        lambda shard: regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet,
+                              shard=shard),
+        lambda: merge_regression(args.experiment),
+        lambda outcome, shard: report_regression(args.experiment, outcome, args.update, shard),
+        f"sdfrender merge {shlex.quote(str(args.experiment))}")
+
+
+def report_regression(experiment: Path, outcome: dict, update: bool, shard=None) -> int:
+    """Print what a regress run (or one shard of it) found: the changed shapes with their diff pages, the
+    references stored, how many shapes render as their references; return the exit status (1: a shape changed)."""
+    changed = [entry for entry in outcome["compared"] if not entry["passed"]]
+    for entry in changed:
+        print(entry["summary"])
+        if entry["page"]:
+            print(f"  diff page: {entry['page']}")
+    part = f" (shard {shard})" if shard is not None and not shard.whole else ""
+    if outcome["stored"]:
+        print(f"stored references of {len(outcome['stored'])} shapes{part} in {ExperimentLayout(experiment).references}")
+    if update or not outcome["compared"]:
         return EXIT_OK
-    print(f"{len(result.comparisons) - len(result.changed)} of {len(result.comparisons)} shapes render as their references")
-    return EXIT_FAILURES if result.changed else EXIT_OK
+    print(f"{len(outcome['compared']) - len(changed)} of {len(outcome['compared'])} shapes{part} render as their references")
+    return EXIT_FAILURES if changed else EXIT_OK

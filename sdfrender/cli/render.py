@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_OK, evaluator_option
+from sdfrender.cli.common import EXIT_OK, evaluator_option, run_sharded, shard_option
 from sdfrender.data.shape_ids import shape_id_argument
 from sdfrender.render.turntable import DEFAULT_EVALUATOR
 from sdfrender.utils.option_types import integer
@@ -38,18 +38,18 @@ def add_parser(commands) -> None:
                                "Dr.Jit has a CUDA backend, else cpu (default: auto)")
     renderer.add_argument("--out", type=Path, help="output folder (default: EXP/renders/<shape>/<rig>; with the shipped "
                           "model renders/<shape>/<rig>, with --mesh renders/<mesh>/<rig>, in the working directory)")
+    renderer.add_argument("--shard", **shard_option("frames", "the same render without --shard renders what the shards left "
+                                                    "and assembles render.json and turntable.gif"))
     renderer.add_argument("--quiet", action="store_true", help="no progress bar")
     renderer.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from sdfrender.experiment.layout import ExperimentLayout
     from sdfrender.render.backend import use_backend
     from sdfrender.render.rigs import load_rig
     from sdfrender.render.turntable import RenderError, render_turntable
-    from sdfrender.utils.folder_lock import exclusive_folder
+    from sdfrender.utils.shards import WHOLE, locked_for
 
     rig = load_rig(args.rig).with_overrides(args.frames, args.resolution)
     if (args.mesh is None) == (args.shape is None):
@@ -63,9 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
         mesh, _ = load_normalized(args.mesh)
         out = args.out or Path("renders") / args.mesh.stem / rig.name
-        with exclusive_folder(out, "render"):
-            report = render_turntable(rig, out, gt_mesh=(mesh.vertices, mesh.faces), label=args.mesh.name,
-                                      progress=not args.quiet, gt_source=str(args.mesh))
+        subject = dict(gt_mesh=(mesh.vertices, mesh.faces), label=args.mesh.name, gt_source=str(args.mesh))
     else:
         from sdfrender.experiment.shapes import load_shape
         from sdfrender.experiment.shipped_default import shipped_experiment
@@ -76,13 +74,24 @@ def run(args: argparse.Namespace) -> int:
             print(f"warning: {args.shape}: its dataset's GT mesh is not at hand; rendering the neural SDF alone", file=sys.stderr)
         # the shipped model's folder belongs to the installation: its renders go into the working directory
         out = args.out or ExperimentLayout(args.experiment or Path()).renders(args.shape, rig.name)
-        with exclusive_folder(out, "render"):
-            report = render_turntable(rig, out, shape.field, shape.gt_mesh, args.evaluator, label=args.shape,
-                                      progress=not args.quiet, gt_source=shape.gt_source)
+        subject = dict(field=shape.field, gt_mesh=shape.gt_mesh, evaluator=args.evaluator, label=args.shape, gt_source=shape.gt_source)
+
+    def render(shard):
+        with locked_for(shard, out, "render"):
+            return render_turntable(rig, out, progress=not args.quiet, shard=shard, **subject)
+
+    return run_sharded(args.shard, render, lambda: render(WHOLE), lambda report, shard: _report(report, shard, rig, out),
+                       "the same 'sdfrender render' without --shard renders what they left and assembles render.json and the GIF")
+
+
+def _report(report: dict, shard, rig, out: Path) -> int:
+    """Print what a render (or one shard of it) did."""
+    import numpy as np
+
+    part = f"frames of shard {shard} of" if not shard.whole else "frames of"
     seconds = [frame["seconds_neural"] for frame in report["frames"]]
-    print(f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out} "
-          f"(neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] else
-          f"rendered {rig.frames} frames of {report['shape']} at {rig.resolution}^2 into {out}")
-    if report["image_metrics"]:
+    timing = f" (neural {np.median(seconds):.2f} s per frame, median)" if report["evaluator"] and seconds else ""
+    print(f"rendered {len(report['frames'])} {part} {report['shape']} at {rig.resolution}^2 into {out}{timing}")
+    if shard.whole and report["image_metrics"]:
         print("  " + ", ".join(f"{name} {value:.4g}" for name, value in report["image_metrics"].items()))
     return EXIT_OK

@@ -32,11 +32,11 @@ from sdfrender.data.surface_samples import read_surface
 from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
 from sdfrender.eval.report import report_page
 from sdfrender.experiment.layout import EvaluationLayout, ReconstructError, ReconstructionLayout, chosen_input, experiment_dataset
-from sdfrender.experiment.shards import WHOLE, Shard, remove_shard_folders, shard_folders
 from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.render.rigs import load_rig
 from sdfrender.utils.atomic_io import atomic_open, write_json
-from sdfrender.utils.folder_lock import exclusive_folder, shared_folder
+from sdfrender.utils.folder_lock import exclusive_folder
+from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
 
 CONVENTIONS = {
     "frame": "unit-sphere frame of each ground-truth shape (DeepSDF normalization)",
@@ -56,7 +56,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
              images: bool = True, evaluator: str = "torch", rig: str = "evaluation", progress: bool = True,
              input: str | None = None, shard: Shard = WHOLE) -> dict:
     """Score the reconstructions of ``split`` from ``input`` (None: the only input it has); return metrics.json's
-    content. A shard (:mod:`sdfrender.experiment.shards`) scores its shapes alone, into its shard folder's
+    content. A shard (:mod:`sdfrender.utils.shards`) scores its shapes alone, into its shard folder's
     metrics.json (settings and shapes, no summary); :func:`merge_evaluation` makes the outputs of the shards."""
     input = chosen_input(Path(experiment), split, input)
     layout = ReconstructionLayout(Path(experiment), split, input)
@@ -70,16 +70,14 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     settings = {"points": points, "seed": seed, "images": {"rig": rig, "evaluator": evaluator} if images else None}
     out = EvaluationLayout(Path(experiment), split, input)
     score = (layout, out, dataset, reconstructions, points, seed, evaluator, rig_used, progress)
-    if shard.whole:
-        with exclusive_folder(out.root, "evaluate"):
-            report = _write_outputs(layout, out, reconstructions, _score_shapes(sorted(reconstructions), *score), settings)
+    with locked_for(shard, out.root, "evaluate") as folder:
+        shapes = _score_shapes(shard.take(sorted(reconstructions)), *score)
+        if shard.whole:
+            report = _write_outputs(layout, out, reconstructions, shapes, settings)
             remove_shard_folders(out.root)  # superseded by this run
             return report
-    command = f"evaluate --shard {shard}"
-    with shared_folder(out.root, command), exclusive_folder(shard.folder(out.root), command):
-        records = {"split": split, "input": input, "settings": settings,
-                   "shapes": _score_shapes(shard.shapes(sorted(reconstructions)), *score)}
-        write_json(shard.folder(out.root) / out.metrics.name, records)
+        records = {"split": split, "input": input, "settings": settings, "shapes": shapes}
+        write_json(folder / out.metrics.name, records)
         return records
 
 

@@ -8,11 +8,14 @@ suite). The first run, or ``--update``, stores the references; later runs
 exit 1 when any shape changed and write a diff page per changed shape into
 ``EXP/regress/changes/<id>/index.html``. A missing or unreadable reference is
 no change: it stops the run before any rendering (exit 2), and ``--update``
-replaces it. One process writes ``EXP/regress`` at a time.
+replaces it. One process writes ``EXP/regress`` at a time, or the shards of one
+run (``--shard``, torchrun: :mod:`sdfrender.utils.shards`), each with its part of
+the shapes; :func:`merge_regression` joins what they found.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 from dataclasses import dataclass
@@ -25,9 +28,12 @@ from sdfrender.eval.image_regression import (
 )
 from sdfrender.experiment.layout import ExperimentLayout
 from sdfrender.render.image_metrics import view_metrics
+from sdfrender.utils.atomic_io import write_json
 from sdfrender.utils.folder_lock import exclusive_folder
+from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
 
 DEFAULT_RIG = "regression"
+OUTCOME_FILE = "regress.json"  # a shard's outcome, in its shard folder
 
 
 class RegressError(ValueError):
@@ -43,6 +49,14 @@ class RegressResult:
     @property
     def changed(self) -> list[Comparison]:
         return [comparison for comparison in self.comparisons if not comparison.passed]
+
+    def outcome(self) -> dict:
+        """What the run found, as JSON: the shapes stored, and per shape compared whether it passed, the
+        comparison's summary and its diff page."""
+        return {"stored": self.stored, "compared": [
+            {"shape": comparison.name, "passed": comparison.passed, "summary": comparison.summary(),
+             "page": str(self.pages[comparison.name]) if comparison.name in self.pages else None}
+            for comparison in self.comparisons]}
 
 
 def neural_about(rig, evaluator) -> dict:
@@ -69,7 +83,11 @@ def render_views(rig, field=None, gt_mesh=None, evaluator="torch") -> tuple[Rend
 
 
 def regress(experiment: Path, update: bool = False, shapes: list[str] | None = None, evaluator: str = "torch",
-            rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True) -> RegressResult:
+            rig_name: str = DEFAULT_RIG, tolerance: Tolerance = Tolerance(), progress: bool = True,
+            shard: Shard = WHOLE) -> dict:
+    """Render and compare (or with ``update`` store) ``shapes`` (default: every training shape; a ``shard``'s
+    part of them); return :meth:`RegressResult.outcome`, which a shard also records in its shard folder's
+    ``regress.json`` for :func:`merge_regression`."""
     from tqdm import tqdm
 
     from sdfrender.experiment.shapes import ShapeNotFound
@@ -84,12 +102,12 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
     if unknown:
         raise ShapeNotFound(f"{experiment}: no training shape {unknown[0]!r} (regress renders training shapes)")
     folders = ExperimentLayout(experiment)
-    selected = shapes or shape_ids
+    selected = shard.take(shapes or shape_ids)
     for shape_id in selected:  # before anything is rendered or written
         check_shape_id(shape_id, str(checkpoint_path(experiment)))
     references = {} if update else _references(folders, selected, neural_about(rig, evaluator))
     stored, comparisons, pages = [], [], {}
-    with exclusive_folder(folders.regress, "regress"):
+    with locked_for(shard, folders.regress, "regress") as records:
         for shape_id in tqdm(selected, desc="regress", unit="shape", disable=not progress, file=sys.stderr):
             result, _ = render_views(rig, ShapeField(model, shape_ids.index(shape_id)), None, evaluator)
             reference_folder = folders.reference(shape_id)
@@ -108,7 +126,31 @@ def regress(experiment: Path, update: bool = False, shapes: list[str] | None = N
                 shutil.rmtree(change_folder, ignore_errors=True)
             else:
                 pages[shape_id] = write_diff_page(change_folder, references[shape_id], result, comparison, *rig.depth_range())
-    return RegressResult(stored, comparisons, pages)
+        outcome = RegressResult(stored, comparisons, pages).outcome()
+        if shard.whole:
+            remove_shard_folders(folders.regress)  # superseded by this run
+        else:
+            write_json(records / OUTCOME_FILE, outcome)
+    return outcome
+
+
+def merge_regression(experiment: Path) -> dict:
+    """The outcomes of the shards of a regress run as one (:meth:`RegressResult.outcome`); their folders are removed."""
+    regress_folder = ExperimentLayout(Path(experiment)).regress
+    merged = {"stored": [], "compared": []}
+    with exclusive_folder(regress_folder, "merge"):
+        for folder in shard_folders(regress_folder):
+            path = folder / OUTCOME_FILE
+            if not path.is_file():
+                continue
+            try:
+                outcome = json.loads(path.read_text())
+                merged["stored"] += list(outcome["stored"])
+                merged["compared"] += list(outcome["compared"])
+            except (OSError, ValueError, KeyError, TypeError):
+                raise RegressError(f"{path}: unreadable shard outcome; run its shard again") from None
+        remove_shard_folders(regress_folder)
+    return merged
 
 
 def _references(folders: ExperimentLayout, shape_ids: list[str], about: dict) -> dict[str, RenderSet]:

@@ -13,7 +13,7 @@ iteration of the best, a ``fit_flag`` where the fit looks wrong
 meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
 an interrupted run are removed. One process writes a split's folder at a time, or the shards of one
-run side by side (:mod:`sdfrender.experiment.shards`): each writes its records into its shard folder,
+run side by side (:mod:`sdfrender.utils.shards`): each writes its records into its shard folder,
 and :func:`merge_reconstruction` folds them into ``reconstruct.json`` (a whole run does that first).
 """
 
@@ -32,9 +32,9 @@ from sdfrender.data.normalization import Normalization
 from sdfrender.experiment.layout import (
     ReconstructError, ReconstructionLayout, experiment_dataset, input_name, input_tag, reconstructed_inputs,
 )
-from sdfrender.experiment.shards import WHOLE, Shard, remove_shard_folders, shard_folders
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
-from sdfrender.utils.folder_lock import exclusive_folder, shared_folder
+from sdfrender.utils.folder_lock import exclusive_folder
+from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
 
 
 def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
@@ -61,14 +61,11 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
                                f"was not trained on, e.g. {', '.join(untrained[:3])}")
     reconstructed_inputs(experiment, split)  # refuses a split folder of the layout without input folders
     layout = ReconstructionLayout(Path(experiment), split, input_name(source, tag))
-    run = (layout, dataset, trained, source, resolution, fit, original_frame, progress, targets)
-    if shard.whole:
-        with exclusive_folder(layout.root, "reconstruct"):
+    with locked_for(shard, layout.root, "reconstruct") as records:
+        if shard.whole:
             _merge_shards(layout)
-            return _reconstruct_shapes(layout.manifest, shape_ids, *run)
-    command = f"reconstruct --shard {shard}"
-    with shared_folder(layout.root, command), exclusive_folder(shard.folder(layout.root), command):
-        return _reconstruct_shapes(shard.folder(layout.root) / layout.manifest.name, shard.shapes(shape_ids), *run)
+        return _reconstruct_shapes(records / layout.manifest.name, shard.take(shape_ids), layout, dataset, trained, source,
+                                   resolution, fit, original_frame, progress, targets)
 
 
 def merge_reconstruction(layout: ReconstructionLayout) -> dict:

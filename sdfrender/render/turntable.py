@@ -39,6 +39,7 @@ from sdfrender.render.depth_normals import DepthNormals
 from sdfrender.render.image_metrics import shape_metrics, view_metrics
 from sdfrender.render.rigs import Rig
 from sdfrender.utils.atomic_io import write_json
+from sdfrender.utils.shards import WHOLE, Shard, remove_shard_folders, shard_folders
 
 GIF_PANEL_SIZE = 512  # turntable.gif is a preview: a 24-frame GIF of 2048^2 panels took 23 s and 3.7 GB to write
 DEPTH_ERROR_SCALE = 0.02
@@ -222,11 +223,11 @@ def source_digest(packages: tuple[Path, ...] | None = None) -> str:
     return digest.hexdigest()
 
 
-def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, dict]]:
-    """The ``render.json`` of an earlier render into ``out`` with this fingerprint (None where there is
-    none), and those of its frame records whose files are all on disk, by frame (a record that lists no
-    files, as some an older sdfrender wrote, is rendered again)."""
-    path = out / "render.json"
+def earlier_render(out: Path, fingerprint: str, records: Path | None = None) -> tuple[dict | None, dict[int, dict]]:
+    """The ``render.json`` of an earlier render into ``out`` (or the records of one of its shards, ``records``)
+    with this fingerprint (None where there is none), and those of its frame records whose files are all on
+    disk, by frame (a record that lists no files, as some an older sdfrender wrote, is rendered again)."""
+    path = records or out / "render.json"
     try:
         earlier = json.loads(path.read_text()) if path.is_file() else None
     except ValueError:  # not JSON: rendered again
@@ -241,19 +242,23 @@ def earlier_render(out: Path, fingerprint: str) -> tuple[dict | None, dict[int, 
 def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = None, evaluator: str = "torch",
                      label: str = "", smooth_gt: bool = False, progress: bool = True, gt_source: str | None = None,
                      frames_per_trace: int = FRAMES_PER_TRACE, trace_settings=None,
-                     gif_panel_size: int = GIF_PANEL_SIZE) -> dict:
-    """Render every frame of ``rig`` into ``out``, keeping the frames an interrupted run with the same
-    :func:`render_fingerprint` finished; return (and write) ``render.json``. ``gt_mesh``: a mesh file, or
-    (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``); frames are traced
-    ``frames_per_trace`` at a time (:func:`frame_groups`) with ``trace_settings`` (:class:`ShapeRenderer`);
-    the GIF's panels are at most ``gif_panel_size`` pixels high."""
+                     gif_panel_size: int = GIF_PANEL_SIZE, shard: Shard = WHOLE) -> dict:
+    """Render every frame of ``rig`` into ``out``, keeping the frames an interrupted run (or the shards of
+    one) with the same :func:`render_fingerprint` finished; return (and write) ``render.json``. ``gt_mesh``:
+    a mesh file, or (vertices, faces) arrays, whose source ``gt_source`` names (for ``render.json``); frames
+    are traced ``frames_per_trace`` at a time (:func:`frame_groups`) with ``trace_settings``
+    (:class:`ShapeRenderer`); the GIF's panels are at most ``gif_panel_size`` pixels high. A ``shard``
+    (:mod:`sdfrender.utils.shards`) renders its frames alone and records them in its shard folder; the
+    render of the whole rig after it renders only what the shards left, and removes their folders."""
     from tqdm import tqdm
 
     from sdfrender.render.image_files import write_gif
 
     fingerprint = render_fingerprint(rig, field, gt_mesh, evaluator, label, smooth_gt)
     earlier, records = earlier_render(out, fingerprint)
-    missing = [frame for frame in range(rig.frames) if frame not in records]
+    for folder in shard_folders(out):
+        records.update(earlier_render(out, fingerprint, folder / "render.json")[1])
+    missing = [frame for frame in shard.take(list(range(rig.frames))) if frame not in records]
     if earlier and earlier["complete"] and not missing and (out / "turntable.gif").is_file():
         return earlier  # finished: nothing is written again
     report = {
@@ -278,15 +283,27 @@ def render_turntable(rig: Rig, out: Path, field=None, gt_mesh: Path | None = Non
         for frame, view in zip(group, views):
             folder = frame_folder(out, frame)
             records[frame] = _frame_record(rig, frame, view, folder, write_view(folder, view, rig))
-            _write_report(out, report, records)
+            if shard.whole:
+                _write_report(out, report, records)
+            else:
+                _write_report(shard.folder(out), report, _shard_records(records, shard, rig))
             bar.update()
     bar.close()
+    if not shard.whole:
+        return {**report, "frames": list(_shard_records(records, shard, rig).values())}
     _remove_frames_from(out, rig.frames)
     write_gif(out / "turntable.gif", [turntable_frame(frame_folder(out, frame), gif_panel_size) for frame in range(rig.frames)])
     if field is not None and not any(record["neural_pixels_hit"] for record in records.values()):
         warnings.warn(f"{label or 'the SDF'}: no frame hit the neural surface; its images are empty", stacklevel=2)
     report["complete"] = True
-    return _write_report(out, report, records)
+    report = _write_report(out, report, records)
+    remove_shard_folders(out)
+    return report
+
+
+def _shard_records(records: dict[int, dict], shard: Shard, rig: Rig) -> dict[int, dict]:
+    """The records of ``shard``'s frames of ``rig`` among ``records``."""
+    return {frame: records[frame] for frame in shard.take(list(range(rig.frames))) if frame in records}
 
 
 def _frame_record(rig: Rig, frame: int, view: ViewRender, folder: Path, metrics: dict[str, float]) -> dict:

@@ -58,7 +58,7 @@ def assert_same_numbers(got, expected, relative=0.0):
         assert got == expected
 
 
-def test_two_shards_merged_equal_one_run(trained, small_rig, capsys):
+def test_two_shards_merged_equal_one_run(trained, capsys):
     experiment, samples = trained
     assert main(["reconstruct", str(experiment), *FAST, "--tag", "whole"]) == 0
     whole, sharded = (ReconstructionLayout(experiment, "train", f"sdf-{name}") for name in ("whole", "sharded"))
@@ -79,14 +79,15 @@ def test_two_shards_merged_equal_one_run(trained, small_rig, capsys):
     assert main(["reconstruct", str(experiment), *FAST, "--tag", "sharded", "--shard", "0/3"]) == 0  # merged shapes are done
     assert sharded.mesh(samples.shape_ids[0]).stat().st_mtime_ns == stamp
 
-    assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-whole", "--rig", small_rig, "--quiet"]) == 0
+    # mesh metrics here; test_torchrun_of_two_processes_equals_one merges image metrics too
+    assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-whole", "--no-images", "--quiet"]) == 0
     for shard in ("0/2", "1/2"):
-        assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-sharded", "--rig", small_rig,
+        assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-sharded", "--no-images",
                      "--shard", shard, "--quiet"]) == 0
     assert not EvaluationLayout(experiment, "train", "sdf-sharded").metrics.is_file()
     assert main(["merge", str(experiment), "--split", "train", "--input", "sdf-sharded"]) == 0
     expected = metrics_of(experiment, "sdf-whole")
-    assert expected["images"]["rig"] == small_rig and expected["shapes_ok"] == 4
+    assert expected["shapes_ok"] == 4
     assert_same_numbers(metrics_of(experiment, "sdf-sharded"), expected)
     tables = [EvaluationLayout(experiment, "train", name).table.read_text() for name in ("sdf-whole", "sdf-sharded")]
     assert tables[0] == tables[1]
@@ -150,8 +151,7 @@ def test_torchrun_of_two_processes_equals_one(trained, small_rig):
     experiment, samples = trained
     if not ReconstructionLayout(experiment, "train", "sdf-whole").manifest.is_file():
         assert main(["reconstruct", str(experiment), *FAST, "--tag", "whole"]) == 0
-    if not EvaluationLayout(experiment, "train", "sdf-whole").metrics.is_file():
-        assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-whole", "--rig", small_rig, "--quiet"]) == 0
+    assert main(["evaluate", str(experiment), "--split", "train", "--input", "sdf-whole", "--rig", small_rig, "--quiet"]) == 0
     finished(torchrun("reconstruct", str(experiment), *FAST, "--tag", "ranks"))
     layout = ReconstructionLayout(experiment, "train", "sdf-ranks")
     assert not (layout.root / "shards").exists()  # rank 0 merged
@@ -163,6 +163,7 @@ def test_torchrun_of_two_processes_equals_one(trained, small_rig):
     output = finished(torchrun("evaluate", str(experiment), "--split", "train", "--input", "sdf-ranks", "--rig", small_rig, "--quiet"))
     assert "4 shapes of split 'train' from sdf-ranks scored, 0 failed" in output
     report, expected = metrics_of(experiment, "sdf-ranks"), metrics_of(experiment, "sdf-whole")
+    assert report["images"] == expected["images"] and expected["images"]["rig"] == small_rig
     for shape_id, entry in expected["shapes"].items():
         for name, value in entry.items():
             if isinstance(value, float):

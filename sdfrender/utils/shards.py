@@ -1,12 +1,12 @@
-"""Which shapes of a split this process does, when several processes share one: ``--shard I/N`` or a torchrun.
+"""Which part of a run this process does, when several processes share one: ``--shard I/N`` or a torchrun.
 
-Shard ``I`` of ``N`` (``0 <= I < N``) takes the split's shapes at positions
-``I, I + N, I + 2N, ...`` of the split's own order: deterministic, and every
-shard gets a mix of the split's classes. Under ``torchrun`` rank ``r`` of a
-world of ``W`` processes is shard ``r/W``; the ranks meet at a barrier
-(torch.distributed, gloo) before rank 0 merges what they wrote. A job array
-(SLURM's ``--array``, a shell loop) passes ``--shard $I/$N`` to each job and
-runs ``sdfrender merge`` when every job has ended.
+Shard ``I`` of ``N`` (``0 <= I < N``) takes the run's items (a split's shapes,
+a render's frames) at positions ``I, I + N, I + 2N, ...`` of their order:
+deterministic, and every shard gets a mix of a split's classes. Under
+``torchrun`` rank ``r`` of a world of ``W`` processes is shard ``r/W``; the
+ranks meet at a barrier (torch.distributed, gloo) before rank 0 merges what
+they wrote. A job array (SLURM's ``--array``, a shell loop) passes
+``--shard $I/$N`` to each job and merges once every job has ended.
 
 Each shard writes its own records into ``<output>/shards/<I>-of-<N>/``, holding a shared lock
 on the output folder (:func:`~sdfrender.utils.folder_lock.shared_folder`) and an exclusive one on
@@ -24,6 +24,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
+
+from sdfrender.utils.folder_lock import exclusive_folder, shared_folder
 
 SHARDS_FOLDER = "shards"
 # a barrier waits for the slowest rank's shapes, which at ShapeNet size may take a day
@@ -53,9 +55,9 @@ class Shard:
         """Whether this one process does every shape."""
         return self.count == 1
 
-    def shapes(self, shape_ids: list[str]) -> list[str]:
-        """This shard's shapes of ``shape_ids`` (positions index, index + count, ...)."""
-        return list(shape_ids[self.index::self.count])
+    def take(self, items: list) -> list:
+        """This shard's part of ``items`` (positions index, index + count, ...)."""
+        return list(items[self.index::self.count])
 
     def folder(self, output: Path) -> Path:
         """Where this shard writes its records in the output folder ``output``."""
@@ -92,6 +94,20 @@ def remove_shard_folders(output: Path) -> None:
         shutil.rmtree(folder)
     with contextlib.suppress(OSError):
         (Path(output) / SHARDS_FOLDER).rmdir()
+
+
+@contextlib.contextmanager
+def locked_for(shard: "Shard", output: Path, command: str) -> Iterator[Path]:
+    """The locks ``shard`` writes ``output`` under, for a ``with`` block: a whole run's exclusive lock on it, or
+    a shard's shared lock on it and exclusive lock on its shard folder; yields where the run keeps its records
+    (``output``, or the shard folder)."""
+    if shard.whole:
+        with exclusive_folder(output, command):
+            yield Path(output)
+        return
+    command = f"{command} --shard {shard}"
+    with shared_folder(output, command), exclusive_folder(shard.folder(output), command):
+        yield shard.folder(output)
 
 
 def torchrun_world() -> int:

@@ -1,0 +1,112 @@
+"""Shapes per hour of test-time fitting: shapes batched through the network, one process or several, per spec.
+
+One fit iteration is what `reconstruct --input sdf` does per shape and
+iteration: the network forward and backward on --samples points per shape
+(the network frozen, gradients to the codes only) and an Adam step of the
+codes. B shapes batched make one forward of B x --samples points with B
+codes. Each configuration runs --steps iterations after two warm-up ones
+(untrained networks of the spec: the cost does not depend on the weights),
+and prints milliseconds per shape-iteration, shapes per hour at 800
+iterations per shape, and the ratio to the first row of its spec (B = 1,
+one process with every core). "P processes" runs P copies at once, each
+with cores / P threads, as `torchrun --nproc-per-node P` does; its shapes
+per hour are the copies' together.
+
+    python bench/fit_throughput.py [--specs deepsdf-cpu attention-self-cpu] [--batches 1 2 4 8] [--processes 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sdfrender_model.network import AutoDecoder  # noqa: E402
+from sdfrender_model.spec import spec_from_dict  # noqa: E402
+from sdfrender_model.training import clamped_l1  # noqa: E402
+
+SPECS = Path(__file__).resolve().parents[1] / "model" / "specs"
+ITERATIONS_PER_SHAPE = 800  # reconstruct's default
+
+
+def seconds_per_iteration(spec_name: str, batch: int, samples: int, steps: int, threads: int) -> float:
+    """Wall seconds of one fit iteration of ``batch`` shapes, on ``threads`` threads."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    spec = spec_from_dict(json.loads((SPECS / f"{spec_name}.json").read_text()))
+    model = AutoDecoder.build(spec.network, spec.training, batch)
+    model.network.eval().requires_grad_(False)
+    optimizer = torch.optim.Adam(model.codes.parameters(), lr=5e-3)
+    points, targets = torch.rand(batch, samples, 3) * 2 - 1, torch.rand(batch, samples) * 0.2 - 0.1
+    index = torch.arange(batch)
+
+    def step():
+        loss = clamped_l1(model(points, index), targets, spec.training.clamp_distance) * batch
+        loss = loss + 1e-4 * model.codes.regularization(index).pow(2).sum()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    for _ in range(2):
+        step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - start) / steps
+
+
+def _copy(arguments, results):
+    results.put(seconds_per_iteration(*arguments))
+
+
+def shape_iterations_per_second(spec_name: str, batch: int, samples: int, steps: int, processes: int) -> float:
+    """Shape-iterations per wall second of ``processes`` copies running at once, each on its share of the cores."""
+    threads = max(1, len(os.sched_getaffinity(0)) // processes)
+    if processes == 1:
+        return batch / seconds_per_iteration(spec_name, batch, samples, steps, threads)
+    context = multiprocessing.get_context("spawn")
+    results = context.Queue()
+    copies = [context.Process(target=_copy, args=((spec_name, batch, samples, steps, threads), results)) for _ in range(processes)]
+    for copy in copies:
+        copy.start()
+    rates = [batch / results.get() for _ in copies]
+    for copy in copies:
+        copy.join()
+    return sum(rates)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--specs", nargs="+", default=["deepsdf-cpu", "attention-self-cpu"])
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 2, 4, 8])
+    parser.add_argument("--processes", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--samples", type=int, default=8000, help="samples per shape and iteration (reconstruct's default)")
+    parser.add_argument("--steps", type=int, default=10)
+    args = parser.parse_args()
+    cores = len(os.sched_getaffinity(0))
+    print(f"{cores} cores; fit iterations of {args.samples} samples per shape; shapes per hour at {ITERATIONS_PER_SHAPE} iterations")
+    print(f"{'spec':<22}{'B':>4}{'processes':>11}{'ms/shape-it':>13}{'shapes/h':>10}{'vs B=1, 1 process':>20}")
+    first_of_spec = {}
+    for spec_name in args.specs:
+        for processes in args.processes:
+            for batch in args.batches:
+                rate = shape_iterations_per_second(spec_name, batch, args.samples, args.steps, processes)
+                first_of_spec.setdefault(spec_name, rate)
+                print(f"{spec_name:<22}{batch:>4}{processes:>11}{1000 / rate:>13.1f}{3600 * rate / ITERATIONS_PER_SHAPE:>10.1f}"
+                      f"{rate / first_of_spec[spec_name]:>19.2f}x", flush=True)
+    if len(args.specs) > 1:
+        base = args.specs[0]
+        for spec_name in args.specs[1:]:
+            print(f"{spec_name} fits a shape in {first_of_spec[base] / first_of_spec[spec_name]:.2f}x {base}'s time (B = 1, 1 process)")
+
+
+if __name__ == "__main__":
+    main()
