@@ -4,8 +4,8 @@ On the first --shapes shapes of a split that EXP has reconstructed from SDF
 samples (`sdfrender reconstruct EXP --split S`), in one process, one run:
 
 - prepare: `prepare`'s whole per-shape job (load, normalize, orient, 250k
-  samples, surface points) on the dataset's copy of the shape's mesh, one
-  worker;
+  samples, surface points, written) on the dataset's copy of the shape's
+  mesh, in this process;
 - fit: DeepSDF's fit, timed over --fit-iterations iterations and scaled to
   reconstruct's 800 (the iterations cost the same);
 - mesh: coarse-to-fine marching cubes at 256^3 of the shape's fitted code,
@@ -42,7 +42,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sdfrender.data.prepare import PrepareConfig, prepare_dataset  # noqa: E402
+from sdfrender.data.mesh_sources import ShapeSource  # noqa: E402
+from sdfrender.data.prepare import prepare_shape  # noqa: E402
+from sdfrender.data.sdf_samples import SamplingConfig  # noqa: E402
 from sdfrender.eval.evaluate import mesh_scores  # noqa: E402
 from sdfrender.experiment.layout import ReconstructionLayout, experiment_dataset  # noqa: E402
 from sdfrender.experiment.shapes import reconstructed_field  # noqa: E402
@@ -113,11 +115,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
         for shape_id in shape_ids:
-            meshes = scratch / "meshes" / shape_id.split("/")[0]
-            meshes.mkdir(parents=True, exist_ok=True)
-            shutil.copy(dataset.mesh(shape_id), meshes / Path(shape_id).with_suffix(".ply").name)
-            config = PrepareConfig(sources=[meshes], out=scratch / "data", workers=1, test_fraction=0.0, overwrite=True)
-            _, prepare_s = timed(lambda: prepare_dataset(config, progress=False))
+            source = ShapeSource(*shape_id.split("/"), dataset.mesh(shape_id))
+            _, prepare_s = timed(lambda: prepare_shape(source, scratch / "data", SamplingConfig(), 0))
             samples = ShapeSamples.load([shape_id], [dataset.samples(shape_id)])
             fit_s = fit_seconds(model.network, spec.training, samples, args.fit_iterations)
             paper_fit_s = fit_seconds(paper_network, paper.training, samples, max(1, args.fit_iterations // 4))

@@ -50,6 +50,14 @@ def shard_option(items: str = "the split's shapes", merge: str = "'sdfrender mer
                 "Under torchrun each rank is a shard and rank 0 merges (docs/commands.md)")
 
 
+def shows_progress(args: argparse.Namespace) -> bool:
+    """Whether a command draws its progress bars: unless --quiet, and under torchrun on rank 0 alone (one bar,
+    not one per rank over each other)."""
+    from sdfrender.utils.shards import torchrun_rank
+
+    return not args.quiet and torchrun_rank() == 0
+
+
 def merge_command(experiment: Path, split: str) -> str:
     """The command line that merges the shards of ``split``'s reconstructions and evaluations."""
     return f"sdfrender merge {shlex.quote(str(experiment))} --split {split}"

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from sdfrender.cli.common import (
     EXIT_FAILURES, EXIT_OK, RECONSTRUCT_RESOLUTION, evaluator_option, input_option, merge_command, report_reconstruction,
-    run_sharded, shard_option,
+    run_sharded, shard_option, shows_progress,
 )
 from sdfrender.data.splits import split_name_argument
 from sdfrender.experiment.layout import ExperimentLayout, chosen_input
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     return run_sharded(
         args.shard,
         lambda shard: evaluate(args.experiment, args.split, args.data, images=not args.no_images, evaluator=args.evaluator,
-                               rig=args.rig, progress=not args.quiet, input=args.input, shard=shard),
+                               rig=args.rig, progress=shows_progress(args), input=args.input, shard=shard),
         lambda: merge_evaluation(args.experiment, args.split, chosen_input(args.experiment, args.split, args.input)),
         lambda report, shard: report_evaluation(args.experiment, args.split, report, shard),
         merge_command(args.experiment, args.split))

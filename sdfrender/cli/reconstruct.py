@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sdfrender.cli.common import RECONSTRUCT_RESOLUTION, merge_command, report_reconstruction, run_sharded, shard_option
+from sdfrender.cli.common import (
+    RECONSTRUCT_RESOLUTION, merge_command, report_reconstruction, run_sharded, shard_option, shows_progress,
+)
 from sdfrender.data.splits import split_name_argument
 from sdfrender.experiment.layout import tag_problem
 from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, schedule_levels
@@ -109,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     return run_sharded(
         args.shard,
         lambda shard: reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit, args.original_frame,
-                                  progress=not args.quiet, tag=args.tag or "", shard=shard),
+                                  progress=shows_progress(args), tag=args.tag or "", shard=shard),
         lambda: merge_reconstruction(layout),
         lambda manifest, shard: report_reconstruction(args.experiment, args.split, manifest, shard),
         merge_command(args.experiment, args.split))

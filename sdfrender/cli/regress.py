@@ -6,7 +6,7 @@ import argparse
 import shlex
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, evaluator_option, run_sharded, shard_option
+from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, evaluator_option, run_sharded, shard_option, shows_progress
 from sdfrender.data.shape_ids import shape_id_argument
 from sdfrender.experiment.layout import ExperimentLayout
 
@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     use_backend("auto")
     return run_sharded(
         args.shard,
-        lambda shard: regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=not args.quiet,
+        lambda shard: regress(args.experiment, args.update, args.shapes, args.evaluator, args.rig, progress=shows_progress(args),
                               shard=shard),
         lambda: merge_regression(args.experiment),
         lambda outcome, shard: report_regression(args.experiment, outcome, args.update, shard),

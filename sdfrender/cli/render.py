@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_OK, evaluator_option, run_sharded, shard_option
+from sdfrender.cli.common import EXIT_OK, evaluator_option, run_sharded, shard_option, shows_progress
 from sdfrender.data.shape_ids import shape_id_argument
 from sdfrender.render.turntable import DEFAULT_EVALUATOR
 from sdfrender.utils.option_types import integer
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     def render(shard):
         with locked_for(shard, out, "render"):
-            return render_turntable(rig, out, progress=not args.quiet, shard=shard, **subject)
+            return render_turntable(rig, out, progress=shows_progress(args), shard=shard, **subject)
 
     return run_sharded(args.shard, render, lambda: render(WHOLE), lambda report, shard: _report(report, shard, rig, out),
                        "the same 'sdfrender render' without --shard renders what they left and assembles render.json and the GIF")

@@ -31,7 +31,9 @@ import numpy as np
 from sdfrender.data.surface_samples import read_surface
 from sdfrender.eval.mesh_metrics import METRIC_NAMES, mesh_metrics
 from sdfrender.eval.report import report_page
-from sdfrender.experiment.layout import EvaluationLayout, ReconstructError, ReconstructionLayout, chosen_input, experiment_dataset
+from sdfrender.experiment.layout import (
+    EvaluationLayout, ReconstructError, ReconstructionLayout, chosen_input, experiment_dataset, read_manifest,
+)
 from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.render.rigs import load_rig
 from sdfrender.utils.atomic_io import atomic_open, write_json
@@ -60,7 +62,7 @@ def evaluate(experiment: Path, split: str, data: Path | None = None, points: int
     metrics.json (settings and shapes, no summary); :func:`merge_evaluation` makes the outputs of the shards."""
     input = chosen_input(Path(experiment), split, input)
     layout = ReconstructionLayout(Path(experiment), split, input)
-    manifest = _reconstruct_manifest(layout)
+    manifest = read_manifest(layout.manifest)
     reconstructions = manifest["shapes"]
     if images and layout.kind == "views" and rig == _fitting_rig(manifest):
         raise ReconstructError(f"{layout.manifest}: the codes were fitted to rig {rig!r}; image metrics over the views "
@@ -85,7 +87,7 @@ def merge_evaluation(experiment: Path, split: str, input: str) -> dict:
     """The outputs of an evaluation from its shards' records, which must have scored every reconstructed shape
     with the same settings; the shard folders are removed once the outputs are written. Returns metrics.json's content."""
     layout, out = ReconstructionLayout(Path(experiment), split, input), EvaluationLayout(Path(experiment), split, input)
-    reconstructions = _reconstruct_manifest(layout)["shapes"]
+    reconstructions = read_manifest(layout.manifest)["shapes"]
     with exclusive_folder(out.root, "merge"):
         records = [(folder / out.metrics.name, _shard_records(folder / out.metrics.name)) for folder in shard_folders(out.root)
                    if (folder / out.metrics.name).is_file()]
@@ -106,16 +108,6 @@ def merge_evaluation(experiment: Path, split: str, input: str) -> dict:
     return report
 
 
-def _reconstruct_manifest(layout: ReconstructionLayout) -> dict:
-    try:
-        manifest = json.loads(layout.manifest.read_text())
-        if not isinstance(manifest["shapes"], dict):
-            raise TypeError
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ReconstructError(f"{layout.manifest}: unreadable manifest; run 'sdfrender reconstruct' again") from None
-    return manifest
-
-
 def _shard_records(path: Path) -> dict:
     try:
         records = json.loads(path.read_text())
@@ -131,9 +123,8 @@ def _score_shapes(shape_ids, layout, out, dataset, reconstructions, points, seed
     shapes = {}
     for shape_id in shape_ids:
         record = reconstructions[shape_id]
-        if not isinstance(record, dict) or record.get("status") != "ok":
-            error = record.get("error", "") if isinstance(record, dict) else "unreadable manifest entry"
-            shapes[shape_id] = {"status": "failed", "error": error}
+        if record.get("status") != "ok":
+            shapes[shape_id] = {"status": "failed", "error": record.get("error", "")}
             continue
         try:
             shapes[shape_id] = {"status": "ok", **mesh_scores(layout.mesh(shape_id), dataset.surface(shape_id), points, seed)}

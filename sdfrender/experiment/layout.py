@@ -158,6 +158,17 @@ class ReconstructionLayout:
         return shape_path(self.root / "fitting_views", shape_id)
 
 
+def read_manifest(path: Path) -> dict:
+    """A ``reconstruct.json`` (a split's, or a shard's records): ``settings`` and a record per shape id."""
+    try:
+        manifest = json.loads(Path(path).read_text())
+        if not isinstance(manifest.get("shapes"), dict) or not all(isinstance(record, dict) for record in manifest["shapes"].values()):
+            raise TypeError
+    except (OSError, ValueError, TypeError, AttributeError):
+        raise ReconstructError(f"{path}: unreadable manifest; delete it and run 'sdfrender reconstruct' again") from None
+    return manifest
+
+
 def reconstructed_inputs(experiment: Path, split: str) -> list[str]:
     """The inputs that ``split`` has reconstructions from (a ``reconstruct.json`` each)."""
     split_folder = Path(experiment) / "reconstructions" / check_split_name(split)

@@ -30,7 +30,7 @@ import torch
 from sdfrender.data.dataset_layout import DatasetLayout
 from sdfrender.data.normalization import Normalization
 from sdfrender.experiment.layout import (
-    ReconstructError, ReconstructionLayout, experiment_dataset, input_name, input_tag, reconstructed_inputs,
+    ReconstructError, ReconstructionLayout, experiment_dataset, input_name, input_tag, read_manifest, reconstructed_inputs,
 )
 from sdfrender.utils.atomic_io import atomic_open, stale_temporaries, write_json, write_ply
 from sdfrender.utils.folder_lock import exclusive_folder
@@ -97,7 +97,7 @@ def _merge_shards(layout: ReconstructionLayout) -> dict:
 def _every_manifest(layout: ReconstructionLayout) -> list[dict]:
     """reconstruct.json and each shard's records, those that exist; refuses records made with other settings."""
     paths = [layout.manifest, *(folder / layout.manifest.name for folder in shard_folders(layout.root))]
-    manifests = [(path, _read_manifest(path)) for path in paths if path.is_file()]
+    manifests = [(path, read_manifest(path)) for path in paths if path.is_file()]
     for path, manifest in manifests[1:]:
         if manifest.get("settings") != manifests[0][1].get("settings"):
             raise ReconstructError(f"{path}: reconstructions with other settings than {manifests[0][0]} "
@@ -121,7 +121,7 @@ def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, sour
 
     model, trained_ids, spec = trained
     trained_loss = training_loss(layout.experiment)
-    manifest = _read_manifest(records) if records.is_file() else {"shapes": {}}
+    manifest = read_manifest(records) if records.is_file() else {"shapes": {}}
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
     if input_tag(layout.input):
         settings["tag"] = input_tag(layout.input)
@@ -179,17 +179,6 @@ def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, sour
             bar.write(f"error: {record['error']}", file=sys.stderr)
         manifest["shapes"][shape_id] = record
         write_json(records, manifest)
-    return manifest
-
-
-def _read_manifest(path: Path) -> dict:
-    """A ``reconstruct.json`` (the split's, or a shard's records)."""
-    try:
-        manifest = json.loads(path.read_text())
-        if not isinstance(manifest.get("shapes"), dict) or not all(isinstance(record, dict) for record in manifest["shapes"].values()):
-            raise TypeError
-    except (OSError, ValueError, TypeError, AttributeError):
-        raise ReconstructError(f"{path}: unreadable manifest; delete it to reconstruct its shapes again") from None
     return manifest
 
 
