@@ -32,8 +32,10 @@ demo: setup
 	$(BIN)/sdfrender doctor
 	$(BIN)/sdfrender demo --out out/demo
 
+# two test processes, each module's tests in one of them (its module fixtures built once): 1.31x one process
+# on 2 cores (README)
 test: setup browser
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 test-slow: setup
 	$(BIN)/python -m pytest -m slow
