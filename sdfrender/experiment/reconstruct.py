@@ -80,7 +80,7 @@ def _merge_shards(layout: ReconstructionLayout) -> dict:
     and stale temporaries removed."""
     manifests = _every_manifest(layout)
     merged = manifests[0] if layout.manifest.is_file() else {"shapes": {}}
-    if len(manifests) > layout.manifest.is_file():  # shards have records
+    if len(manifests) > (1 if layout.manifest.is_file() else 0):  # shards have records
         shapes = {}
         for manifest in manifests:
             for shape_id, record in manifest["shapes"].items():
