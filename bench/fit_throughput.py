@@ -1,11 +1,11 @@
 """Shapes per hour of test-time fitting: shapes batched through the network, one process or several, per spec.
 
-One fit iteration is what `reconstruct --input sdf` does per shape and
-iteration: the network forward and backward on --samples points per shape
-(the network frozen, gradients to the codes only) and an Adam step of the
-codes. B shapes batched make one forward of B x --samples points with B
-codes. Each configuration runs --steps iterations after two warm-up ones
-(untrained networks of the spec: the cost does not depend on the weights),
+One fit iteration is an iteration of `reconstruct --input sdf --batch B`'s
+fit (sdfrender_model.fitting.fit_shapes): each shape's sample draw, the
+network forward and backward on B x --samples points (the network frozen,
+gradients to the B codes only) and an Adam step of the codes, in fp32. Each
+configuration runs --steps iterations after two warm-up ones (untrained
+networks of the spec fitted to spheres: the cost does not depend on the weights),
 and prints milliseconds per shape-iteration, shapes per hour at 800
 iterations per shape, and the ratio to the first row of its spec (B = 1,
 one process with every core). "P processes" runs P copies at once, each
@@ -29,38 +29,32 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sdfrender_model.fitting import FitSpec, fit_shapes  # noqa: E402
 from sdfrender_model.network import AutoDecoder  # noqa: E402
 from sdfrender_model.spec import spec_from_dict  # noqa: E402
-from sdfrender_model.training import clamped_l1  # noqa: E402
 
 SPECS = Path(__file__).resolve().parents[1] / "model" / "specs"
 ITERATIONS_PER_SHAPE = 800  # reconstruct's default
 
 
 def seconds_per_iteration(spec_name: str, batch: int, samples: int, steps: int, threads: int) -> float:
-    """Wall seconds of one fit iteration of ``batch`` shapes, on ``threads`` threads."""
+    """Wall seconds of one iteration of ``fit_shapes`` (reconstruct's fit) over ``batch`` shapes, on ``threads`` threads."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     spec = spec_from_dict(json.loads((SPECS / f"{spec_name}.json").read_text()))
-    model = AutoDecoder.build(spec.network, spec.training, batch)
-    model.network.eval().requires_grad_(False)
-    optimizer = torch.optim.Adam(model.codes.parameters(), lr=5e-3)
-    points, targets = torch.rand(batch, samples, 3) * 2 - 1, torch.rand(batch, samples) * 0.2 - 0.1
-    index = torch.arange(batch)
-
-    def step():
-        loss = clamped_l1(model(points, index), targets, spec.training.clamp_distance) * batch
-        loss = loss + 1e-4 * model.codes.regularization(index).pow(2).sum()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-
-    for _ in range(2):
-        step()
+    network = AutoDecoder.build(spec.network, spec.training, 1).network
+    shapes = [sphere_samples(shape, 4 * samples) for shape in range(batch)]
+    fit_shapes(network, spec.training, shapes, FitSpec(iterations=2, samples=samples, precision="fp32"))  # warm-up
     start = time.perf_counter()
-    for _ in range(steps):
-        step()
+    fit_shapes(network, spec.training, shapes, FitSpec(iterations=steps, samples=samples, precision="fp32"))
     return (time.perf_counter() - start) / steps
+
+
+def sphere_samples(shape: int, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(positive, negative) SDF rows of a sphere of radius 0.3 + 0.05 * shape: a different target per shape."""
+    points = torch.rand(count, 3) * 2 - 1
+    rows = torch.cat([points, points.norm(dim=1, keepdim=True) - (0.3 + 0.05 * shape)], dim=1)
+    return rows[rows[:, 3] > 0], rows[rows[:, 3] <= 0]
 
 
 def _copy(arguments, results):

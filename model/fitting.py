@@ -12,11 +12,11 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .network import AutoDecoder, SDFNetwork
+from .network import AutoDecoder, SDFNetwork, new_codes
 from .random_state import private_rng
 from .samples import ShapeSamples
 from .spec import TrainingSpec
-from .training import clamped_l1
+from .training import clamped_l1_per_shape
 
 
 @dataclass(frozen=True)
@@ -44,30 +44,44 @@ def surface_point_samples(points: torch.Tensor, normals: torch.Tensor, offset: f
 
 def fit_shape(network: SDFNetwork, training: TrainingSpec, positive: torch.Tensor, negative: torch.Tensor,
               fit: FitSpec = FitSpec()) -> tuple[AutoDecoder, list[float]]:
-    """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration (seeded by
-    ``fit.seed``; the caller's random state is left as it was)."""
+    """A one-shape auto-decoder around the frozen ``network``, and the loss per iteration."""
+    return fit_shapes(network, training, [(positive, negative)], fit)[0]
+
+
+def fit_shapes(network: SDFNetwork, training: TrainingSpec, samples: list[tuple[torch.Tensor, torch.Tensor]],
+               fit: FitSpec = FitSpec()) -> list[tuple[AutoDecoder, list[float]]]:
+    """:func:`fit_shape` of several shapes at once: each iteration is one forward and backward of all
+    their samples through the frozen ``network``. Each shape keeps what its own fit would have: its
+    initial code (and local MLP), its sample draws, its learning-rate schedule and its loss, and its
+    code's gradient is that of its own loss (the batch minimises their sum), so Adam's per-element steps
+    are those of separate fits and the results equal them up to floating-point rounding. Seeded by
+    ``fit.seed``; the caller's random state is left as it was."""
     with private_rng(fit.seed):
-        return _fit(network, training, positive, negative, fit)
+        return _fit(network, training, samples, fit)
 
 
-def _fit(network: SDFNetwork, training: TrainingSpec, positive: torch.Tensor, negative: torch.Tensor,
-         fit: FitSpec) -> tuple[AutoDecoder, list[float]]:
+def _fit(network: SDFNetwork, training: TrainingSpec, samples: list[tuple[torch.Tensor, torch.Tensor]],
+         fit: FitSpec) -> list[tuple[AutoDecoder, list[float]]]:
     network.eval().requires_grad_(False)
-    model = AutoDecoder.one_shape(network, replace(training, code_init_std=fit.init_std))
-    samples = ShapeSamples(["fit"], [positive], [negative])
+    start = AutoDecoder.one_shape(network, replace(training, code_init_std=fit.init_std)).codes.state_dict()  # each shape's
+    model = AutoDecoder(network, new_codes(network, training, len(samples)))
+    model.codes.load_state_dict({name: value.repeat(len(samples), *[1] * (value.dim() - 1)) for name, value in start.items()})
+    shapes = [ShapeSamples(["fit"], [positive], [negative]) for positive, negative in samples]
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
-    index = torch.zeros(1, dtype=torch.long)
+    index = torch.arange(len(samples))
     losses = []
     for iteration in range(fit.iterations):
         for group in optimizer.param_groups:
             group["lr"] = fit.lr * (0.1 if iteration >= fit.lr_drop_at else 1.0)
-        batch = samples.batch([0], fit.samples, iteration, fit.seed)
+        batch = torch.cat([shape.batch([0], fit.samples, iteration, fit.seed) for shape in shapes])
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fit.precision == "bf16"):
             predicted = model(batch[..., :3], index)
-        loss = clamped_l1(predicted.float(), batch[..., 3], training.clamp_distance)
-        loss = loss + fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+        per_shape = clamped_l1_per_shape(predicted.float(), batch[..., 3], training.clamp_distance)
+        per_shape = per_shape + fit.code_regularization * model.codes.regularization(index).pow(2)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        per_shape.sum().backward()
         optimizer.step()
-        losses.append(loss.item())
-    return model.eval(), losses
+        losses.append(per_shape.tolist())
+    model.eval()
+    return [(AutoDecoder.one_shape(network, training, model.shape_codes(shape)).eval(), [row[shape] for row in losses])
+            for shape in range(len(samples))]

@@ -72,11 +72,20 @@ class TransformerBlock(nn.Module):
 
     def forward(self, token: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
         token = self.to_out(self._value(token, context)) + token
-        value, gate = self.feedforward_in(self.feedforward_norm(token)).chunk(2, dim=-1)
+        value, gate = self.feedforward_in(_normed(self.feedforward_norm, token, self.feedforward_in.weight.dtype)).chunk(2, dim=-1)
         return self.feedforward_out(value * F.gelu(gate)) + token
 
     def _value(self, token: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
         """The attention layer's output before its projection: the single key's value (softmax weight 1)."""
         if context is None:
-            return F.linear(self.attention_norm(token), self.to_qkv.weight.chunk(3)[2])
-        return F.linear(self.context_norm(context), self.to_kv.weight.chunk(2)[1]).expand(*token.shape[:-1], -1)
+            value = self.to_qkv.weight.chunk(3)[2]
+            return F.linear(_normed(self.attention_norm, token, value.dtype), value)
+        value = self.to_kv.weight.chunk(2)[1]
+        return F.linear(_normed(self.context_norm, context, value.dtype), value).expand(*token.shape[:-1], -1)
+
+
+def _normed(norm: nn.LayerNorm, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``norm(x)`` computed in x's precision, handed on in ``dtype`` (the next layer's weights'). In bf16 inference
+    the tokens hold fp32 encoded points (sdfrender_model.encoding) and the residual stream keeps them in fp32;
+    only the matmuls run in bf16."""
+    return F.layer_norm(x, norm.normalized_shape, norm.weight.to(x.dtype), norm.bias.to(x.dtype), norm.eps).to(dtype)

@@ -63,6 +63,11 @@ def clamped_l1(predicted: torch.Tensor, target: torch.Tensor, delta: float) -> t
     return (predicted.clamp(-delta, delta) - target.clamp(-delta, delta)).abs().mean()
 
 
+def clamped_l1_per_shape(predicted: torch.Tensor, target: torch.Tensor, delta: float) -> torch.Tensor:
+    """:func:`clamped_l1` of each shape's row of (B, P) values: (B,)."""
+    return (predicted.clamp(-delta, delta) - target.clamp(-delta, delta)).abs().mean(dim=1)
+
+
 def resolve_device(name: str, process: Process) -> torch.device:
     if name not in ("auto", "cpu", "cuda"):
         raise TrainingError(f"unknown device {name!r}; use cpu, cuda or auto")

@@ -22,6 +22,9 @@ VARIANTS = {
     "self_pe": {"attention": "self", "positional_frequencies": 3},
     "local": {"local_codes": True, "positional_frequencies": 3},
     "local_self_pe": {"attention": "self", "positional_frequencies": 3, "local_codes": True},
+    "paper_self": {"attention": "paper_self", "positional_frequencies": 3},
+    "paper_cross_coords": {"attention": "paper_cross_coords", "positional_frequencies": 3},
+    "paper_cross_latent": {"attention": "paper_cross_latent", "positional_frequencies": 3},
 }
 
 

@@ -58,6 +58,10 @@ def add_parser(commands) -> None:
                         help=f"--input sdf or points: samples per iteration, half inside and half outside: an even number >= 2 "
                         f"(default: {fit_defaults.samples})")
     fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"--input sdf or points: learning rate, > 0 (default: {fit_defaults.lr:g})")
+    fitter.add_argument("--batch", type=integer(minimum=1), default=1,
+                        help="--input sdf or points: shapes fitted at once, in one forward and backward through the network "
+                        "per iteration; each shape's result is its own fit's up to rounding. On a CPU 1 to 4 cost about the "
+                        "same per shape (README, Fitting many shapes) (default: 1)")
     fitter.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                         help="of the fit, and of meshing away from the surface (values near it are fp32); "
                              "auto: bf16 where the CPU has AVX-512 BF16 or AMX, else fp32 (default: auto)")
@@ -88,12 +92,15 @@ def _schedule_problem(text) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdfrender.experiment.layout import ReconstructionLayout, input_name
+    from sdfrender.experiment.layout import ReconstructError, ReconstructionLayout, input_name
     from sdfrender.experiment.reconstruct import merge_reconstruction, reconstruct
     from sdfrender.render.rigs import load_rig
     from sdfrender_model.field import default_precision
 
     precision = default_precision() if args.precision == "auto" else args.precision
+    if args.batch > 1 and args.input not in ("sdf", "points"):
+        raise ReconstructError(f"--batch {args.batch}: only --input sdf and points fit in batches (views fit one shape at a time, "
+                           "learned codes are not fitted)")
     if args.input == "views":
         from sdfrender.render.backend import use_backend
 
@@ -111,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     return run_sharded(
         args.shard,
         lambda shard: reconstruct(args.experiment, args.split, args.data, args.input, args.resolution, fit, args.original_frame,
-                                  progress=shows_progress(args), tag=args.tag or "", shard=shard),
+                                  progress=shows_progress(args), tag=args.tag or "", shard=shard,
+                                  batch=args.batch),
         lambda: merge_reconstruction(layout),
         lambda manifest, shard: report_reconstruction(args.experiment, args.split, manifest, shard),
         merge_command(args.experiment, args.split))

@@ -9,8 +9,8 @@ writes ``meshes_original/`` in the mesh's input frame) and
 fitted code's depth and their depth error, as PNGs) and ``reconstruct.json``
 (per shape: status or error, the fit's first, final and best loss and the
 iteration of the best, a ``fit_flag`` where the fit looks wrong
-(:mod:`sdfrender.experiment.fit_diagnostics`), seconds for fit and mesh, SDF evaluations used by
-meshing and by a dense grid). Every file is written
+(:mod:`sdfrender.experiment.fit_diagnostics`), seconds for fit and mesh (a shape fitted in a batch
+of ``fit_batch`` shapes: its share of the batch's seconds), SDF evaluations used by meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
 an interrupted run are removed. One process writes a split's folder at a time, or the shards of one
 run side by side (:mod:`sdfrender.utils.shards`): each writes its records into its shard folder,
@@ -37,10 +37,11 @@ from sdfrender.utils.folder_lock import exclusive_folder
 from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
 
 
-def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int,
-                fit, original_frame: bool = False, progress: bool = True, tag: str = "", shard: Shard = WHOLE) -> dict:
+def reconstruct(experiment: Path, split: str, data: Path | None, source: str, resolution: int, fit,
+                original_frame: bool = False, progress: bool = True, tag: str = "", shard: Shard = WHOLE, batch: int = 1) -> dict:
     """Fit and mesh every shape of ``split`` (of ``shard``) to ``source`` (one of RECONSTRUCTION_INPUTS), into the
-    input folder named by ``source`` and ``tag``; return the manifest (a shard's: its own shapes)."""
+    input folder named by ``source`` and ``tag``; return the manifest (a shard's: its own shapes). ``batch``:
+    SDF-sample and point fits of that many shapes at once (:func:`sdfrender_model.fitting.fit_shapes`)."""
     from sdfrender_model.checkpoint import load_trained
 
     trained = model, trained_ids, spec = load_trained(experiment)
@@ -65,7 +66,7 @@ def reconstruct(experiment: Path, split: str, data: Path | None, source: str, re
         if shard.whole:
             _merge_shards(layout)
         return _reconstruct_shapes(records / layout.manifest.name, shard.take(shape_ids), layout, dataset, trained, source,
-                                   resolution, fit, original_frame, progress, targets)
+                                   resolution, fit, original_frame, progress, targets, batch)
 
 
 def merge_reconstruction(layout: ReconstructionLayout) -> dict:
@@ -106,20 +107,19 @@ def _every_manifest(layout: ReconstructionLayout) -> list[dict]:
 
 
 def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, source, resolution, fit, original_frame, progress,
-                        targets) -> dict:
+                        targets, batch: int) -> dict:
     """Reconstruct ``shape_ids`` into ``layout``, recording each in the manifest ``records`` (reconstruct.json, or
-    a shard's), skipping those any manifest of the folder records as done. ``targets``: where the views come from
-    the user's images, each shape's ``views_at`` (else the views are rendered from the dataset's meshes)."""
+    a shard's), skipping those any manifest of the folder records as done; SDF-sample and point fits ``batch``
+    shapes at a time. ``targets``: where the views come from the user's images, each shape's ``views_at`` (else
+    the views are rendered from the dataset's meshes)."""
     from tqdm import tqdm
 
     from sdfrender.experiment.fit_diagnostics import fit_flag, training_loss
-    from sdfrender.experiment.view_fitting import fit_views, fitted_images, loss_summary, mean_codes, write_fitting_views
-    from sdfrender_model.array_files import read_npz
+    from sdfrender.experiment.view_fitting import loss_summary
     from sdfrender_model.field import ShapeField, default_precision
-    from sdfrender_model.fitting import FitSpec, fit_shape
+    from sdfrender_model.fitting import FitSpec
     from sdfrender_model.meshing import extract_mesh
 
-    model, trained_ids, spec = trained
     trained_loss = training_loss(layout.experiment)
     manifest = read_manifest(records) if records.is_file() else {"shapes": {}}
     settings = json.loads(json.dumps({"input": source, "resolution": resolution, "fit": fit.__dict__ if fit is not None else None}))
@@ -132,54 +132,85 @@ def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, sour
         done.update((shape_id, record) for shape_id, record in other["shapes"].items() if record.get("status") == "ok")
     manifest["settings"] = settings
     precision = fit.precision if isinstance(fit, FitSpec) else default_precision()  # view fits and learned codes have none
-    bar = tqdm(shape_ids, desc=f"reconstruct {layout.split} ({layout.input})", unit="shape", disable=not progress, file=sys.stderr)
-    for shape_id in bar:
-        if shape_id in done and layout.mesh(shape_id).is_file():
-            continue
-        record = {"status": "ok"}
-        start = time.perf_counter()
-        try:
-            normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
-                if original_frame else None
-            samples = None if source in ("learned", "views") else _fit_samples(dataset, shape_id, source)
-            if source == "views" and targets is None and not dataset.mesh(shape_id).is_file():
-                raise OSError(f"{dataset.mesh(shape_id)}: missing (the views are rendered from the dataset's mesh)")
-        except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
-            manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
-            bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
+    pending = [shape_id for shape_id in shape_ids if not (shape_id in done and layout.mesh(shape_id).is_file())]
+    bar = tqdm(total=len(shape_ids), initial=len(shape_ids) - len(pending), desc=f"reconstruct {layout.split} ({layout.input})",
+               unit="shape", disable=not progress, file=sys.stderr)
+    for group in [pending[first:first + batch] for first in range(0, len(pending), batch)]:
+        inputs = {}
+        for shape_id in group:
+            try:
+                inputs[shape_id] = _shape_inputs(dataset, shape_id, source, original_frame, targets is None)
+            except (OSError, ValueError) as error:  # SampleError, MeshError, ArrayFileError: this shape's inputs
+                manifest["shapes"][shape_id] = {"status": "failed", "error": f"{shape_id}: cannot read its inputs ({error})"}
+                bar.write(f"error: {manifest['shapes'][shape_id]['error']}", file=sys.stderr)
+                write_json(records, manifest)
+                bar.update()
+        for shape_id, (fitted, losses, fit_seconds) in _fit_group(inputs, dataset, trained, source, fit, progress, targets,
+                                                                  layout).items():
+            record = {"status": "ok"} if len(inputs) == 1 else {"status": "ok", "fit_batch": len(inputs)}
+            meshing_start = time.perf_counter()
+            with atomic_open(layout.code(shape_id)) as handle:
+                torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
+            mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
+            summary = loss_summary(losses)
+            flag = fit_flag(summary, source, trained_loss)
+            if flag:
+                record["fit_flag"] = flag
+                bar.write(f"warning: {shape_id}: {flag}", file=sys.stderr)
+            record.update(fit_losses=summary, fit_seconds=round(fit_seconds, 2),
+                          mesh_seconds=round(time.perf_counter() - meshing_start, 2),
+                          evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
+            if mesh.ok:
+                write_ply(layout.mesh(shape_id), mesh.vertices, mesh.faces)
+                normalization = inputs[shape_id][0]
+                if normalization is not None:
+                    write_ply(layout.mesh(shape_id, True), normalization.invert(mesh.vertices), mesh.faces)
+            else:
+                record.update(status="failed", error=f"{shape_id}: {mesh.message}")
+                bar.write(f"error: {record['error']}", file=sys.stderr)
+            manifest["shapes"][shape_id] = record
             write_json(records, manifest)
-            continue
+            bar.update()
+    return manifest
+
+
+def _shape_inputs(dataset: DatasetLayout | None, shape_id: str, source: str, original_frame: bool, views_from_mesh: bool):
+    """(normalization or None, SDF samples or None) of a shape, read before its fit: an OSError or ValueError
+    naming the file where they cannot be read."""
+    from sdfrender_model.array_files import read_npz
+
+    normalization = Normalization.from_npz(read_npz(dataset.normalization(shape_id), ("offset", "scale"))) \
+        if original_frame else None
+    samples = None if source in ("learned", "views") else _fit_samples(dataset, shape_id, source)
+    if source == "views" and views_from_mesh and not dataset.mesh(shape_id).is_file():
+        raise OSError(f"{dataset.mesh(shape_id)}: missing (the views are rendered from the dataset's mesh)")
+    return normalization, samples
+
+
+def _fit_group(inputs: dict, dataset, trained, source: str, fit, progress: bool, targets, layout) -> dict:
+    """shape id -> (fitted one-shape model, loss per iteration, seconds of its fit) for the shapes of ``inputs``:
+    SDF-sample and point fits of the group in one batch (each shape's seconds its share of the batch's),
+    view fits (with their fitting views written) and learned codes one shape at a time."""
+    from sdfrender.experiment.view_fitting import fit_views, fitted_images, mean_codes, write_fitting_views
+    from sdfrender_model.fitting import fit_shapes
+
+    model, trained_ids, spec = trained
+    if source in ("sdf", "points") and inputs:
+        start = time.perf_counter()
+        fits = fit_shapes(model.network, spec.training, [samples for _, samples in inputs.values()], fit)
+        share = (time.perf_counter() - start) / len(inputs)
+        return {shape_id: (fitted, losses, share) for shape_id, (fitted, losses) in zip(inputs, fits)}
+    fitted_shapes = {}
+    for shape_id in inputs:
+        start = time.perf_counter()
         if source == "views":
             views_at = targets[shape_id] if targets is not None else _mesh_views(dataset.mesh(shape_id), fit)
             fitted, losses = fit_views(model.network, spec.training, mean_codes(model), views_at, fit, progress, shape_id)
-        elif samples is None:
-            fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
-        else:
-            fitted, losses = fit_shape(model.network, spec.training, *samples, fit)
-        if source == "views":  # what the fit saw and reached, in the fit's seconds
             write_fitting_views(layout.fitting_views(shape_id), fitted_images(fitted, views_at(fit.levels[-1])))
-        fitted_at = time.perf_counter()
-        with atomic_open(layout.code(shape_id)) as handle:
-            torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
-        mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
-        summary = loss_summary(losses)
-        flag = fit_flag(summary, source, trained_loss)
-        if flag:
-            record["fit_flag"] = flag
-            bar.write(f"warning: {shape_id}: {flag}", file=sys.stderr)
-        record.update(fit_losses=summary, fit_seconds=round(fitted_at - start, 2),
-                      mesh_seconds=round(time.perf_counter() - fitted_at, 2),
-                      evaluations=mesh.evaluations, dense_evaluations=mesh.dense_evaluations)
-        if mesh.ok:
-            write_ply(layout.mesh(shape_id), mesh.vertices, mesh.faces)
-            if normalization is not None:
-                write_ply(layout.mesh(shape_id, True), normalization.invert(mesh.vertices), mesh.faces)
         else:
-            record.update(status="failed", error=f"{shape_id}: {mesh.message}")
-            bar.write(f"error: {record['error']}", file=sys.stderr)
-        manifest["shapes"][shape_id] = record
-        write_json(records, manifest)
-    return manifest
+            fitted, losses = _learned_shape(model, spec, trained_ids, shape_id), []
+        fitted_shapes[shape_id] = (fitted, losses, time.perf_counter() - start)
+    return fitted_shapes
 
 
 def _mesh_views(mesh: Path, fit):

@@ -70,6 +70,24 @@ def test_reconstruct_and_evaluate_a_split(trained, capsys):
 
 
 
+def test_reconstruct_in_batches_fits_as_one_shape_at_a_time(trained, tmp_path):
+    """--batch 3 over the 4 shapes (a batch of 3, then one of 1): each shape's code and losses are its
+    unbatched fit's up to rounding, and the manifest says which shapes shared a batch."""
+    experiment, samples = trained
+    copy = copy_trained(experiment, tmp_path / "exp")
+    assert main(["reconstruct", str(copy), *FAST]) == 0
+    assert main(["reconstruct", str(copy), *FAST, "--batch", "3", "--tag", "batched"]) == 0
+    alone, batched = ReconstructionLayout(copy, "train", "sdf"), ReconstructionLayout(copy, "train", "sdf-batched")
+    records = json.loads(batched.manifest.read_text())["shapes"]
+    assert [records[shape_id].get("fit_batch") for shape_id in samples.shape_ids] == [3, 3, 3, None]
+    assert all(record["status"] == "ok" and batched.mesh(shape_id).is_file() for shape_id, record in records.items())
+    for shape_id in samples.shape_ids:
+        one, many = (torch.load(layout.code(shape_id), weights_only=True) for layout in (alone, batched))
+        assert many["losses"] == pytest.approx(one["losses"], rel=1e-4, abs=1e-6), shape_id
+        for name, value in one["codes"].items():
+            torch.testing.assert_close(many["codes"][name], value, rtol=1e-4, atol=1e-6)
+
+
 def copy_trained(experiment, destination):
     shutil.copytree(experiment, destination, ignore=shutil.ignore_patterns("reconstructions", "eval"))
     return destination
@@ -139,13 +157,14 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
 
 @pytest.mark.parametrize("command", [["reconstruct", "--tag", "../up"], ["reconstruct", "--tag", "Views"], ["reconstruct", "--tag", ""],
                                      ["evaluate", "--input", "views-"], ["evaluate", "--input", "meshes"],
-                                     ["compare", "--input", "sdf-a/b"]])
+                                     ["compare", "--input", "sdf-a/b"], ["reconstruct", "--input", "views", "--batch", "2"],
+                                     ["reconstruct", "--batch", "0"]])
 def test_bad_tags_and_inputs_are_refused_in_one_line(trained, tmp_path, command, capsys):
     experiment, _ = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     assert main([command[0], str(copy), *command[1:]]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and ("tag" in err or "input" in err), err
+    assert len(err.splitlines()) == 1 and ("tag" in err or "input" in err or "--batch" in err), err
     assert not (copy / "reconstructions").exists() and not (copy / "eval").exists()
 
 
