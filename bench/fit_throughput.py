@@ -3,7 +3,8 @@
 One fit iteration is an iteration of `reconstruct --input sdf --batch B`'s
 fit (sdfrender_model.fitting.fit_shapes): each shape's sample draw, the
 network forward and backward on B x --samples points (the network frozen,
-gradients to the B codes only) and an Adam step of the codes, in fp32. Each
+gradients to the B codes only) and an Adam step of the codes, in
+--precision (reconstruct's default: bf16 where the CPU has it). Each
 configuration runs --steps iterations after two warm-up ones (untrained
 networks of the spec fitted to spheres: the cost does not depend on the weights),
 and prints milliseconds per shape-iteration, shapes per hour at 800
@@ -29,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sdfrender_model.field import default_precision  # noqa: E402
 from sdfrender_model.fitting import FitSpec, fit_shapes  # noqa: E402
 from sdfrender_model.network import AutoDecoder  # noqa: E402
 from sdfrender_model.spec import spec_from_dict  # noqa: E402
@@ -37,16 +39,16 @@ SPECS = Path(__file__).resolve().parents[1] / "model" / "specs"
 ITERATIONS_PER_SHAPE = 800  # reconstruct's default
 
 
-def seconds_per_iteration(spec_name: str, batch: int, samples: int, steps: int, threads: int) -> float:
+def seconds_per_iteration(spec_name: str, batch: int, samples: int, steps: int, threads: int, precision: str) -> float:
     """Wall seconds of one iteration of ``fit_shapes`` (reconstruct's fit) over ``batch`` shapes, on ``threads`` threads."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     spec = spec_from_dict(json.loads((SPECS / f"{spec_name}.json").read_text()))
     network = AutoDecoder.build(spec.network, spec.training, 1).network
     shapes = [sphere_samples(shape, 4 * samples) for shape in range(batch)]
-    fit_shapes(network, spec.training, shapes, FitSpec(iterations=2, samples=samples, precision="fp32"))  # warm-up
+    fit_shapes(network, spec.training, shapes, FitSpec(iterations=2, samples=samples, precision=precision))  # warm-up
     start = time.perf_counter()
-    fit_shapes(network, spec.training, shapes, FitSpec(iterations=steps, samples=samples, precision="fp32"))
+    fit_shapes(network, spec.training, shapes, FitSpec(iterations=steps, samples=samples, precision=precision))
     return (time.perf_counter() - start) / steps
 
 
@@ -61,14 +63,14 @@ def _copy(arguments, results):
     results.put(seconds_per_iteration(*arguments))
 
 
-def shape_iterations_per_second(spec_name: str, batch: int, samples: int, steps: int, processes: int) -> float:
+def shape_iterations_per_second(spec_name: str, batch: int, samples: int, steps: int, processes: int, precision: str) -> float:
     """Shape-iterations per wall second of ``processes`` copies running at once, each on its share of the cores."""
     threads = max(1, len(os.sched_getaffinity(0)) // processes)
     if processes == 1:
-        return batch / seconds_per_iteration(spec_name, batch, samples, steps, threads)
+        return batch / seconds_per_iteration(spec_name, batch, samples, steps, threads, precision)
     context = multiprocessing.get_context("spawn")
     results = context.Queue()
-    copies = [context.Process(target=_copy, args=((spec_name, batch, samples, steps, threads), results)) for _ in range(processes)]
+    copies = [context.Process(target=_copy, args=((spec_name, batch, samples, steps, threads, precision), results)) for _ in range(processes)]
     for copy in copies:
         copy.start()
     rates = [batch / results.get() for _ in copies]
@@ -84,15 +86,19 @@ def main() -> None:
     parser.add_argument("--processes", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--samples", type=int, default=8000, help="samples per shape and iteration (reconstruct's default)")
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                        help="of the fit, as reconstruct's --precision (auto: bf16 where the CPU has it natively)")
     args = parser.parse_args()
+    precision = default_precision() if args.precision == "auto" else args.precision
     cores = len(os.sched_getaffinity(0))
-    print(f"{cores} cores; fit iterations of {args.samples} samples per shape; shapes per hour at {ITERATIONS_PER_SHAPE} iterations")
+    print(f"{cores} cores; fit iterations of {args.samples} samples per shape in {precision}; shapes per hour at "
+          f"{ITERATIONS_PER_SHAPE} iterations")
     print(f"{'spec':<22}{'B':>4}{'processes':>11}{'ms/shape-it':>13}{'shapes/h':>10}{'vs B=1, 1 process':>20}")
     first_of_spec = {}
     for spec_name in args.specs:
         for processes in args.processes:
             for batch in args.batches:
-                rate = shape_iterations_per_second(spec_name, batch, args.samples, args.steps, processes)
+                rate = shape_iterations_per_second(spec_name, batch, args.samples, args.steps, processes, precision)
                 first_of_spec.setdefault(spec_name, rate)
                 print(f"{spec_name:<22}{batch:>4}{processes:>11}{1000 / rate:>13.1f}{3600 * rate / ITERATIONS_PER_SHAPE:>10.1f}"
                       f"{rate / first_of_spec[spec_name]:>19.2f}x", flush=True)

@@ -4,6 +4,8 @@ DeepSDF's reconstruction recipe by default: 800 Adam iterations, learning rate
 5e-3 divided by 10 at iteration 400, 8000 samples per iteration (half
 positive, half negative), clamped L1 plus 1e-4 * ||z||^2, codes initialised
 with standard deviation 0.01. The same forward pass as training is used.
+``free_space`` draws a share of each iteration's samples from those far from
+the surface instead (:func:`free_space_rows`).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import torch
 
 from .network import AutoDecoder, SDFNetwork, new_codes
 from .random_state import private_rng
-from .samples import ShapeSamples
+from .samples import ShapeSamples, seed_for
 from .spec import TrainingSpec
 from .training import clamped_l1_per_shape
 
@@ -29,6 +31,22 @@ class FitSpec:
     init_std: float = 0.01
     precision: str = "fp32"  # fp32 | bf16 (autocast)
     seed: int = 0
+    free_space: float = 0.0  # share of each iteration's samples drawn from those far from the surface (free_space_rows)
+
+
+FREE_SPACE_DISTANCE = 0.05  # |sdf| beyond which a sample counts as free space (unit-sphere units)
+
+
+def free_space_rows(positive: torch.Tensor, negative: torch.Tensor) -> torch.Tensor:
+    """A shape's samples farther than FREE_SPACE_DISTANCE from its surface, of either sign.
+
+    DeepSDF's draw (half positive, half negative, most samples within a few hundredths of the surface)
+    leaves little of each iteration far from the surface: 17-19% of it beyond 0.05 for the shared
+    airplanes. A network can then hold thin surfaces there that no drawn sample contradicts (spurious
+    parts where other shapes have theirs); a share of each iteration drawn from these rows constrains
+    that space (docs/benchmarks.md, Ablation)."""
+    rows = torch.cat([positive, negative])
+    return rows[rows[:, 3].abs() > FREE_SPACE_DISTANCE]
 
 
 def surface_point_samples(points: torch.Tensor, normals: torch.Tensor, offset: float = 0.005) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,13 +85,14 @@ def _fit(network: SDFNetwork, training: TrainingSpec, samples: list[tuple[torch.
     model = AutoDecoder(network, new_codes(network, training, len(samples)))
     model.codes.load_state_dict({name: value.repeat(len(samples), *[1] * (value.dim() - 1)) for name, value in start.items()})
     shapes = [ShapeSamples(["fit"], [positive], [negative]) for positive, negative in samples]
+    free = [free_space_rows(positive, negative) for positive, negative in samples]
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
     index = torch.arange(len(samples))
     losses = []
     for iteration in range(fit.iterations):
         for group in optimizer.param_groups:
             group["lr"] = fit.lr * (0.1 if iteration >= fit.lr_drop_at else 1.0)
-        batch = torch.cat([shape.batch([0], fit.samples, iteration, fit.seed) for shape in shapes])
+        batch = torch.cat([_draw(shape, rows, fit, iteration) for shape, rows in zip(shapes, free)])
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fit.precision == "bf16"):
             predicted = model(batch[..., :3], index)
         per_shape = clamped_l1_per_shape(predicted.float(), batch[..., 3], training.clamp_distance)
@@ -85,3 +104,18 @@ def _fit(network: SDFNetwork, training: TrainingSpec, samples: list[tuple[torch.
     model.eval()
     return [(AutoDecoder.one_shape(network, training, model.shape_codes(shape)).eval(), [row[shape] for row in losses])
             for shape in range(len(samples))]
+
+
+def _draw(samples: ShapeSamples, free: torch.Tensor, fit: FitSpec, iteration: int) -> torch.Tensor:
+    """One shape's ``fit.samples`` samples of an iteration (1, fit.samples, 4): DeepSDF's draw (an even count),
+    and a ``fit.free_space`` share of them from its ``free`` rows (none where it has none); seeded by
+    (seed, iteration) alone, so a shape draws the same in a batch as alone."""
+    free_count = 0
+    if fit.free_space and len(free):
+        free_count = round(fit.free_space * fit.samples)
+        free_count += (fit.samples - free_count) % 2
+    batch = samples.batch([0], fit.samples - free_count, iteration, fit.seed)
+    if not free_count:
+        return batch
+    generator = torch.Generator().manual_seed(seed_for(fit.seed, iteration, 1))
+    return torch.cat([batch, free[torch.randint(len(free), (1, free_count), generator=generator)]], dim=1)

@@ -58,6 +58,10 @@ def add_parser(commands) -> None:
                         help=f"--input sdf or points: samples per iteration, half inside and half outside: an even number >= 2 "
                         f"(default: {fit_defaults.samples})")
     fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"--input sdf or points: learning rate, > 0 (default: {fit_defaults.lr:g})")
+    fitter.add_argument("--free-space", type=number(minimum=0, maximum=0.9), default=fit_defaults.free_space,
+                        help="--input sdf or points: share of each iteration's samples drawn from those farther than 0.05 "
+                        "from the surface, in [0, 0.9]; the rest as DeepSDF draws them. 0.3 removed most spurious parts of "
+                        "a locally-conditioned model's fits (docs/benchmarks.md, Ablation) (default: 0, DeepSDF's recipe)")
     fitter.add_argument("--batch", type=integer(minimum=1), default=1,
                         help="--input sdf or points: shapes fitted at once, in one forward and backward through the network "
                         "per iteration; each shape's result is its own fit's up to rounding. On a CPU 1 to 4 cost about the "
@@ -113,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
                           rays_per_view=args.rays_per_view).with_losses(set(args.losses.split(",")))
     else:
         fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
-                      precision=precision)
+                      precision=precision, free_space=args.free_space)
     layout = ReconstructionLayout(args.experiment, args.split, input_name(args.input, args.tag or ""))
     return run_sharded(
         args.shard,
