@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, help="train every variant this many epochs (default: the spec's own)")
     parser.add_argument("--iterations", type=int, default=800, help="reconstruction iterations (default: 800)")
     parser.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
+    parser.add_argument("--free-space", type=float, default=0.0,
+                        help="reconstruct's --free-space for every variant (default: 0, DeepSDF's draw)")
     parser.add_argument("--precision", default="bf16", choices=["fp32", "bf16"], help="training precision")
     parser.add_argument("--rig", default=str(Path(__file__).parent / "ablation_rig.json"),
                         help="views of the image metrics (default: the evaluation rig at 128 px)")
@@ -97,7 +99,7 @@ def main() -> None:
         sdfrender("train", "--spec", str(spec), "--data", args.data, "--split", args.train_split,
                   "--out", str(experiment), "--precision", args.precision, "--quiet", *resume)
         sdfrender("reconstruct", str(experiment), "--split", args.test_split, "--iterations", str(args.iterations),
-                  "--resolution", str(args.resolution), "--quiet")
+                  "--resolution", str(args.resolution), "--free-space", str(args.free_space), "--quiet")
         sdfrender("evaluate", str(experiment), "--split", args.test_split, "--rig", args.rig, "--quiet")
         print(f"{experiment.name}: {time.perf_counter() - start:.0f} s", flush=True)
         experiments.append(str(experiment))
