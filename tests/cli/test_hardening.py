@@ -212,7 +212,8 @@ def test_bad_command_line_values_are_refused_in_one_line_before_any_output(exper
         ("reconstruct", exp): {
             "--resolution": ["30", "1", "0", "-4", "4096"], "--samples": ["0", "1", "3"], "--lr": ["nan", "0", "-1", "inf"],
             "--iterations": ["-5", "0"], "--split": ["../../x"], "--views": ["0", "-1", "x"],
-            "--schedule": ["16", "16:0", "4:10", "a:b", ""], "--rays-per-view": ["-1", "1.5", "x"]},
+            "--schedule": ["16", "16:0", "4:10", "a:b", ""], "--rays-per-view": ["-1", "1.5", "x"],
+            "--batch": ["0", "-1", "1.5"], "--free-space": ["-0.1", "0.95", "nan"]},
         ("evaluate", exp): {"--split": ["../x"]},
         ("compare", exp, "--out", str(out)): {"--split": ["a/b"]},
         ("regress", exp): {"--shapes": ["../../victim", "a", "a/b/c"]},
