@@ -59,7 +59,7 @@ def add_parser(commands) -> None:
                         f"(default: {fit_defaults.samples})")
     fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"--input sdf or points: learning rate, > 0 (default: {fit_defaults.lr:g})")
     fitter.add_argument("--free-space", type=number(minimum=0, maximum=0.9), default=fit_defaults.free_space,
-                        help="--input sdf or points: share of each iteration's samples drawn from those farther than 0.05 "
+                        help="--input sdf: share of each iteration's samples drawn from those farther than 0.05 "
                         "from the surface, in [0, 0.9]; the rest as DeepSDF draws them. 0.3 removed most spurious parts of "
                         "a locally-conditioned model's fits (docs/benchmarks.md, Ablation) (default: 0, DeepSDF's recipe)")
     fitter.add_argument("--batch", type=integer(minimum=1), default=1,
@@ -102,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
     from sdfrender_model.field import default_precision
 
     precision = default_precision() if args.precision == "auto" else args.precision
+    if args.free_space and args.input != "sdf":
+        raise ReconstructError(f"--free-space {args.free_space:g}: only --input sdf has samples far from the surface "
+                               "(point-cloud samples lie within 0.005 of it; views and learned codes fit no samples)")
     if args.batch > 1 and args.input not in ("sdf", "points"):
         raise ReconstructError(f"--batch {args.batch}: only --input sdf and points fit in batches (views fit one shape at a time, "
                            "learned codes are not fitted)")

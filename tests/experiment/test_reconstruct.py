@@ -158,13 +158,14 @@ def test_reconstructions_of_a_split_from_different_inputs_sit_side_by_side(train
 @pytest.mark.parametrize("command", [["reconstruct", "--tag", "../up"], ["reconstruct", "--tag", "Views"], ["reconstruct", "--tag", ""],
                                      ["evaluate", "--input", "views-"], ["evaluate", "--input", "meshes"],
                                      ["compare", "--input", "sdf-a/b"], ["reconstruct", "--input", "views", "--batch", "2"],
+                                     ["reconstruct", "--input", "points", "--free-space", "0.3"],
                                      ["reconstruct", "--batch", "0"]])
 def test_bad_tags_and_inputs_are_refused_in_one_line(trained, tmp_path, command, capsys):
     experiment, _ = trained
     copy = copy_trained(experiment, tmp_path / "exp")
     assert main([command[0], str(copy), *command[1:]]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and ("tag" in err or "input" in err or "--batch" in err), err
+    assert len(err.splitlines()) == 1 and ("tag" in err or "input" in err or "--batch" in err or "--free-space" in err), err
     assert not (copy / "reconstructions").exists() and not (copy / "eval").exists()
 
 
