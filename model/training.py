@@ -60,12 +60,16 @@ class Process:
 
 
 def clamped_l1(predicted: torch.Tensor, target: torch.Tensor, delta: float) -> torch.Tensor:
-    return (predicted.clamp(-delta, delta) - target.clamp(-delta, delta)).abs().mean()
+    return _clamped_error(predicted, target, delta).mean()
 
 
 def clamped_l1_per_shape(predicted: torch.Tensor, target: torch.Tensor, delta: float) -> torch.Tensor:
     """:func:`clamped_l1` of each shape's row of (B, P) values: (B,)."""
-    return (predicted.clamp(-delta, delta) - target.clamp(-delta, delta)).abs().mean(dim=1)
+    return _clamped_error(predicted, target, delta).mean(dim=1)
+
+
+def _clamped_error(predicted: torch.Tensor, target: torch.Tensor, delta: float) -> torch.Tensor:
+    return (predicted.clamp(-delta, delta) - target.clamp(-delta, delta)).abs()
 
 
 def resolve_device(name: str, process: Process) -> torch.device:

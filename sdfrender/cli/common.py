@@ -58,9 +58,10 @@ def shows_progress(args: argparse.Namespace) -> bool:
     return not args.quiet and torchrun_rank() == 0
 
 
-def merge_command(experiment: Path, split: str) -> str:
-    """The command line that merges the shards of ``split``'s reconstructions and evaluations."""
-    return f"sdfrender merge {shlex.quote(str(experiment))} --split {split}"
+def merge_command(experiment: Path, split: str | None = None) -> str:
+    """The command line that merges the shards of ``split``'s reconstructions and evaluations (without a
+    split: of a regress run)."""
+    return f"sdfrender merge {shlex.quote(str(experiment))}" + (f" --split {split}" if split else "")
 
 
 def run_sharded(requested, work, merge, report, merge_command: str) -> int:

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import shlex
 from pathlib import Path
 
-from sdfrender.cli.common import EXIT_FAILURES, EXIT_OK, evaluator_option, run_sharded, shard_option, shows_progress
+from sdfrender.cli.common import (
+    EXIT_FAILURES, EXIT_OK, evaluator_option, merge_command, run_sharded, shard_option, shows_progress,
+)
 from sdfrender.data.shape_ids import shape_id_argument
 from sdfrender.experiment.layout import ExperimentLayout
 
@@ -44,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
                               shard=shard),
         lambda: merge_regression(args.experiment),
         lambda outcome, shard: report_regression(args.experiment, outcome, args.update, shard),
-        f"sdfrender merge {shlex.quote(str(args.experiment))}")
+        merge_command(args.experiment))
 
 
 def report_regression(experiment: Path, outcome: dict, update: bool, shard=None) -> int:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ from sdfrender.render.image_metrics import IMAGE_METRIC_NAMES
 from sdfrender.render.rigs import load_rig
 from sdfrender.utils.atomic_io import atomic_open, write_json
 from sdfrender.utils.folder_lock import exclusive_folder
-from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
+from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_records
 
 CONVENTIONS = {
     "frame": "unit-sphere frame of each ground-truth shape (DeepSDF normalization)",
@@ -89,15 +88,14 @@ def merge_evaluation(experiment: Path, split: str, input: str) -> dict:
     layout, out = ReconstructionLayout(Path(experiment), split, input), EvaluationLayout(Path(experiment), split, input)
     reconstructions = read_manifest(layout.manifest)["shapes"]
     with exclusive_folder(out.root, "merge"):
-        records = [(folder / out.metrics.name, _shard_records(folder / out.metrics.name)) for folder in shard_folders(out.root)
-                   if (folder / out.metrics.name).is_file()]
+        records = shard_records(out.root, out.metrics.name, {"shapes": dict, "settings": dict})
         if not records:
             raise ReconstructError(f"{out.root}: no evaluation shards to merge")
         shapes = {}
-        for path, shard_records in records:
-            if shard_records["settings"] != records[0][1]["settings"]:
+        for path, scored in records:
+            if scored["settings"] != records[0][1]["settings"]:
                 raise ReconstructError(f"{path}: scored with other settings than {records[0][0]}; evaluate the split again")
-            shapes.update(shard_records["shapes"])
+            shapes.update(scored["shapes"])
         missing = sorted(set(reconstructions) - set(shapes))
         if missing:
             raise ReconstructError(f"{out.root}: its shards scored {len(reconstructions) - len(missing)} of the "
@@ -106,16 +104,6 @@ def merge_evaluation(experiment: Path, split: str, input: str) -> dict:
         report = _write_outputs(layout, out, reconstructions, dict(sorted(shapes.items())), records[0][1]["settings"])
         remove_shard_folders(out.root)
     return report
-
-
-def _shard_records(path: Path) -> dict:
-    try:
-        records = json.loads(path.read_text())
-        if not isinstance(records["shapes"], dict) or not isinstance(records["settings"], dict):
-            raise TypeError
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ReconstructError(f"{path}: unreadable shard records; delete it and run its shard again") from None
-    return records
 
 
 def _score_shapes(shape_ids, layout, out, dataset, reconstructions, points, seed, evaluator, rig, progress) -> dict:

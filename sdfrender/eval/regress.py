@@ -15,7 +15,6 @@ the shapes; :func:`merge_regression` joins what they found.
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 from dataclasses import dataclass
@@ -30,7 +29,7 @@ from sdfrender.experiment.layout import ExperimentLayout
 from sdfrender.render.image_metrics import view_metrics
 from sdfrender.utils.atomic_io import write_json
 from sdfrender.utils.folder_lock import exclusive_folder
-from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_folders
+from sdfrender.utils.shards import WHOLE, Shard, locked_for, remove_shard_folders, shard_records
 
 DEFAULT_RIG = "regression"
 OUTCOME_FILE = "regress.json"  # a shard's outcome, in its shard folder
@@ -139,16 +138,9 @@ def merge_regression(experiment: Path) -> dict:
     regress_folder = ExperimentLayout(Path(experiment)).regress
     merged = {"stored": [], "compared": []}
     with exclusive_folder(regress_folder, "merge"):
-        for folder in shard_folders(regress_folder):
-            path = folder / OUTCOME_FILE
-            if not path.is_file():
-                continue
-            try:
-                outcome = json.loads(path.read_text())
-                merged["stored"] += list(outcome["stored"])
-                merged["compared"] += list(outcome["compared"])
-            except (OSError, ValueError, KeyError, TypeError):
-                raise RegressError(f"{path}: unreadable shard outcome; run its shard again") from None
+        for _, outcome in shard_records(regress_folder, OUTCOME_FILE, {"stored": list, "compared": list}):
+            merged["stored"] += outcome["stored"]
+            merged["compared"] += outcome["compared"]
         remove_shard_folders(regress_folder)
     return merged
 

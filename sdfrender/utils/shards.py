@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import json
 import os
 import re
 import shutil
@@ -86,6 +87,24 @@ def shard_folders(output: Path) -> list[Path]:
     found = [child for child in folder.iterdir() if _SHARD_FOLDER.fullmatch(child.name) and child.is_dir()] \
         if folder.is_dir() else []
     return sorted(found, key=lambda child: tuple(int(part) for part in _SHARD_FOLDER.fullmatch(child.name).groups()))
+
+
+def shard_records(output: Path, name: str, fields: dict[str, type]) -> list[tuple[Path, dict]]:
+    """The records file ``name`` of each shard folder of ``output`` that has one, in shard order, read as JSON
+    objects holding ``fields`` (name -> type); a :class:`ShardError` naming a file that cannot be read or
+    does not hold them."""
+    found = []
+    for path in (folder / name for folder in shard_folders(output)):
+        if not path.is_file():
+            continue
+        try:
+            records = json.loads(path.read_text())
+            if not all(isinstance(records[field], kind) for field, kind in fields.items()):
+                raise TypeError
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ShardError(f"{path}: unreadable shard records; delete it and run its shard again") from None
+        found.append((path, records))
+    return found
 
 
 def remove_shard_folders(output: Path) -> None:
