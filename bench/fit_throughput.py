@@ -9,11 +9,14 @@ configuration runs --steps iterations after two warm-up ones (untrained
 networks of the spec fitted to spheres: the cost does not depend on the weights),
 and prints milliseconds per shape-iteration, shapes per hour at 800
 iterations per shape, and the ratio to the first row of its spec (B = 1,
-one process with every core). "P processes" runs P copies at once, each
+one process with every core). With --repeats R every configuration is
+timed R times, the configurations taken in turn R times over (so that a
+slow spell of a shared machine falls on all of them), and the median is
+printed with the range. "P processes" runs P copies at once, each
 with cores / P threads, as `torchrun --nproc-per-node P` does; its shapes
 per hour are the copies' together.
 
-    python bench/fit_throughput.py [--specs deepsdf-cpu attention-self-cpu] [--batches 1 2 4 8] [--processes 1 2]
+    python bench/fit_throughput.py [--specs deepsdf-cpu attention-self-cpu] [--batches 1 2 4 8] [--processes 1 2] [--repeats 1]
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -86,6 +90,7 @@ def main() -> None:
     parser.add_argument("--processes", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--samples", type=int, default=8000, help="samples per shape and iteration (reconstruct's default)")
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=1, help="times each configuration is timed, in turn; the median is printed")
     parser.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                         help="of the fit, as reconstruct's --precision (auto: bf16 where the CPU has it natively)")
     args = parser.parse_args()
@@ -93,19 +98,26 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0))
     print(f"{cores} cores; fit iterations of {args.samples} samples per shape in {precision}; shapes per hour at "
           f"{ITERATIONS_PER_SHAPE} iterations")
-    print(f"{'spec':<22}{'B':>4}{'processes':>11}{'ms/shape-it':>13}{'shapes/h':>10}{'vs B=1, 1 process':>20}")
+    configurations = [(spec_name, processes, batch) for spec_name in args.specs for processes in args.processes for batch in args.batches]
+    rates = {configuration: [] for configuration in configurations}
+    for _ in range(args.repeats):
+        for spec_name, processes, batch in configurations:
+            rates[spec_name, processes, batch].append(
+                shape_iterations_per_second(spec_name, batch, args.samples, args.steps, processes, precision))
+    print(f"{'spec':<22}{'B':>4}{'processes':>11}{'ms/shape-it':>13}{'range':>15}{'shapes/h':>10}{'vs B=1, 1 process':>20}")
     first_of_spec = {}
-    for spec_name in args.specs:
-        for processes in args.processes:
-            for batch in args.batches:
-                rate = shape_iterations_per_second(spec_name, batch, args.samples, args.steps, processes, precision)
-                first_of_spec.setdefault(spec_name, rate)
-                print(f"{spec_name:<22}{batch:>4}{processes:>11}{1000 / rate:>13.1f}{3600 * rate / ITERATIONS_PER_SHAPE:>10.1f}"
-                      f"{rate / first_of_spec[spec_name]:>19.2f}x", flush=True)
+    for spec_name, processes, batch in configurations:
+        runs = rates[spec_name, processes, batch]
+        rate = statistics.median(runs)
+        first_of_spec.setdefault(spec_name, rate)
+        spread = f"{1000 / max(runs):.1f}-{1000 / min(runs):.1f}"
+        print(f"{spec_name:<22}{batch:>4}{processes:>11}{1000 / rate:>13.1f}{spread:>15}{3600 * rate / ITERATIONS_PER_SHAPE:>10.1f}"
+              f"{rate / first_of_spec[spec_name]:>19.2f}x")
     if len(args.specs) > 1:
         base = args.specs[0]
         for spec_name in args.specs[1:]:
-            print(f"{spec_name} fits a shape in {first_of_spec[base] / first_of_spec[spec_name]:.2f}x {base}'s time (B = 1, 1 process)")
+            print(f"{spec_name} fits a shape in {first_of_spec[base] / first_of_spec[spec_name]:.2f}x {base}'s time "
+                  f"(B = 1, 1 process; medians of {args.repeats})")
 
 
 if __name__ == "__main__":

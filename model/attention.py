@@ -19,7 +19,8 @@ result (width D) is what the DeepSDF decoder receives, beside f.
 The block is nn.MultiheadAttention's computation on its parameters (so
 checkpoints and the Dr.Jit port read the same tensors), written out for the
 CPU: the code's share of a token is computed once per shape, and the average
-over queries is taken before the output projection.
+over queries is taken before the output projection. For a global code the
+block runs in closed form per point (:mod:`sdfrender_model.global_code_attention`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .encoding import point_linear
+from .global_code_attention import global_code_attention
 
 
 class AttentionConditioner(nn.Module):
@@ -50,6 +52,8 @@ class AttentionConditioner(nn.Module):
 
     def forward(self, latent: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """latent (B, P or 1, L) and features (B, P, F) -> (B, P, D)."""
+        if latent.dim() == features.dim() == 3 and latent.shape[1] == 1:
+            return global_code_attention(self, latent, features)  # the same block, per point in closed form
         batch_shape = features.shape[:-1]
         z = latent.unflatten(-1, (self.tokens, -1))
         weight_z, weight_f = self.to_token.weight.split([z.shape[-1], features.shape[-1]], dim=1)

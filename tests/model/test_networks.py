@@ -84,6 +84,35 @@ def test_only_the_single_token_form_ignores_queries_and_keys(variant, degenerate
     assert torch.allclose(before, after, atol=1e-6) == degenerate
 
 
+@pytest.mark.parametrize("variant", ["self", "self_pe", "cross_coords", "cross_latent", "single_token"])
+def test_attention_of_a_global_code_in_closed_form_equals_the_block(variant, monkeypatch):
+    """The per-point closed form of a global code's attention (sdfrender_model.global_code_attention)
+    gives the block's values and gradients (codes, every parameter, the points): the block itself runs
+    where the code is given per point. In float64 with every parameter moved off its initial value."""
+    import sdfrender_model.attention
+
+    model = build(variant).double()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.add_(0.3 * torch.randn_like(parameter))
+    closed_form_calls = []
+    closed_form = sdfrender_model.attention.global_code_attention
+    monkeypatch.setattr(sdfrender_model.attention, "global_code_attention",
+                        lambda *args: closed_form_calls.append(1) or closed_form(*args))
+    conditioner = model.network.conditioner
+    p = points(400).double().reshape(2, 200, 3).requires_grad_(True)
+    features = model.network.encoding(p)
+    codes = model.codes(torch.tensor([0, 2]), features)
+    closed, block = conditioner(codes, features), conditioner(codes.expand(-1, 200, -1), features)
+    assert len(closed_form_calls) == 1 and closed.shape == block.shape == (2, 200, conditioner.output_size)
+    assert torch.allclose(closed, block, rtol=1e-12, atol=1e-12)
+    weights = torch.randn_like(block)  # a loss that weighs every output differently
+    inputs = [p, model.codes.latent.weight, *conditioner.parameters()]
+    for closed_grad, block_grad in zip(torch.autograd.grad((closed * weights).sum(), inputs, retain_graph=True),
+                                       torch.autograd.grad((block * weights).sum(), inputs)):
+        assert torch.allclose(closed_grad, block_grad, rtol=1e-10, atol=1e-12)
+
+
 def test_positional_encoding_is_nerfs_gamma_with_fixed_bounds():
     encoding = PositionalEncoding(3)
     p = torch.tensor([[0.25, -0.5, 0.9]])
