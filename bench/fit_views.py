@@ -54,6 +54,8 @@ def main() -> None:
     defaults = ViewFitSpec()
     parser.add_argument("--schedule", default=",".join(f"{size}:{count}" for size, count in zip(defaults.levels, defaults.iterations)))
     parser.add_argument("--rays-per-view", type=int, default=defaults.rays_per_view)
+    parser.add_argument("--code-regularization", type=float, default=defaults.code_regularization)
+    parser.add_argument("--unbounded-code", action="store_true", help="let the code leave training's code_max_norm")
     parser.add_argument("--resolution", type=int, default=128, help="marching-cubes cells per axis of both meshes")
     parser.add_argument("--no-baseline", action="store_true", help="view fits only")
     args = parser.parse_args()
@@ -62,10 +64,12 @@ def main() -> None:
     dataset = experiment_dataset(args.experiment, args.data)
     levels = schedule_levels(args.schedule)
     fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
-                      rays_per_view=args.rays_per_view)
+                      rays_per_view=args.rays_per_view, code_regularization=args.code_regularization,
+                      bounded_code=not args.unbounded_code)
     precision = default_precision()
     print(f"view fit: {args.views} views of rig {fit.rig!r}, schedule {args.schedule}, "
-          f"{args.rays_per_view or 'all'} rays per view and iteration; baseline: SDF-sample fit, "
+          f"{args.rays_per_view or 'all'} rays per view and iteration, code regularization {fit.code_regularization}"
+          f"{'' if fit.bounded_code else ', the code unbounded'}; baseline: SDF-sample fit, "
           f"{FitSpec().iterations} iterations, {precision}; meshes at N = {args.resolution}")
     print(f"{'shape':<24}{'views s':>9}{'chamfer':>10}{'sdf s':>8}{'chamfer':>10}{'ratio':>8}")
     rows, timings, iterations = [], {}, 0

@@ -10,6 +10,8 @@ attaches its images to the code (:mod:`sdfrender.render.differentiable`); the lo
     + silhouette_weight * DIST's hinges on the minimum SDF along each wrongly covered ray
     + code_regularization * |z|^2
 
+with the code kept within the training codes' bound (``code_max_norm``) unless ``bounded_code`` is False.
+
 Normals are central differences of the SDF at half a pixel's footprint, since a ReLU network's own
 gradient has no derivative with respect to its code (sdfrender.render.differentiable).
 """
@@ -39,6 +41,7 @@ class ViewFitSpec:
     normal_weight: float = 5.0
     silhouette_weight: float = 1.0
     code_regularization: float = 1e-4
+    bounded_code: bool = True  # the code kept within training's code_max_norm, where the training codes lie
     rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
     seed: int = 0
 
@@ -84,8 +87,12 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
     from sdfrender_model.random_state import private_rng
 
     network.eval().requires_grad_(False)
-    # the code unbounded while it is fitted, as DeepSDF's reconstruction fits codes
-    model = AutoDecoder.one_shape(network, replace(training, code_max_norm=0.0), initial_codes)
+    # the code within training's bound (code_max_norm), as the SDF-sample fits' (sdfrender_model.fitting) and
+    # as ``evaluate`` and ``render`` read a fitted code: the image loss (1.4-2.7 at the end of 8-view fits
+    # of airplanes, against training's SDF loss of 0.0095) leaves the 1e-4 |z|^2 prior almost no weight,
+    # and unbounded fits left the ball of the training codes (norms up to 1.24 against a bound of 1) with
+    # a worse median Chamfer (bench/HISTORY.md)
+    model = AutoDecoder.one_shape(network, training if fit.bounded_code else replace(training, code_max_norm=0.0), initial_codes)
     optimizer = torch.optim.Adam(model.codes.parameters(), lr=fit.lr)
     clock = _PartClock(timings if timings is not None else {})
     losses = []
@@ -109,6 +116,7 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                 bar.update()
                 bar.set_postfix(level=level, loss=f"{losses[-1]:.4f}")
         bar.close()
+    model.codes.apply_max_norm()  # the code as the last iteration's lookup would have held it (no-op unbounded)
     return model.eval(), losses
 
 

@@ -66,6 +66,26 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     assert depth_only["shapes"]["cc0/spot"]["fit_losses"]["first"] < summary["first"]
 
 
+@pytest.mark.parametrize("bounded", [True, False])
+def test_a_view_fits_code_stays_within_the_training_codes_bound(spot_dataset, bounded):
+    """A view fit keeps the code within training's code_max_norm, where the training codes lie (and as
+    ``evaluate`` reads it); steps of Adam at learning rate 1 from just inside the bound would leave it."""
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
+    from sdfrender.render.backend import use_backend
+    from sdfrender_model.checkpoint import load_trained
+
+    use_backend("cpu")
+    model, _, spec = load_trained(shipped_experiment())
+    start = mean_codes(model)
+    bound = spec.training.code_max_norm
+    start["latent.weight"] = start["latent.weight"] * (0.99 * bound / start["latent.weight"].norm())
+    fit = ViewFitSpec(levels=(16,), iterations=(3,), lr=1.0, bounded_code=bounded)
+    fitted, _ = fit_views(model.network, spec.training, start, mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0, 1]), fit)
+    norm = fitted.codes.latent.weight.detach().norm().item()
+    assert norm <= bound * (1 + 1e-6) if bounded else norm > 2 * bound, norm
+
+
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
     experiment = tmp_path / "exp"
     install_shipped(experiment)
