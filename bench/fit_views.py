@@ -16,7 +16,8 @@ march, no gradients), attach (the differentiable images' forward pass),
 backward and optimizer step.
 
     python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
-        [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--resolution 128] [--no-baseline]
+        [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--code-regularization 1e-4] [--unbounded-code]
+        [--resolution 128] [--no-baseline]
 """
 
 from __future__ import annotations

@@ -18,9 +18,11 @@ result (width D) is what the DeepSDF decoder receives, beside f.
 
 The block is nn.MultiheadAttention's computation on its parameters (so
 checkpoints and the Dr.Jit port read the same tensors), written out for the
-CPU: the code's share of a token is computed once per shape, and the average
-over queries is taken before the output projection. For a global code the
-block runs in closed form per point (:mod:`sdfrender_model.global_code_attention`).
+CPU: the average over queries is taken before the output projection. A
+global code (B, 1, L) takes the closed form per point of
+:mod:`sdfrender_model.global_code_attention`; the block as written here
+serves codes given per point (local codes), and is the reference the closed
+form is tested against.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ class AttentionConditioner(nn.Module):
         batch_shape = features.shape[:-1]
         z = latent.unflatten(-1, (self.tokens, -1))
         weight_z, weight_f = self.to_token.weight.split([z.shape[-1], features.shape[-1]], dim=1)
-        # W [z_k, f] + b + e_k as W_z z_k + (W_f f + b + e_k): a global code's part once per shape
+        # W [z_k, f] + b + e_k as W_z z_k + (W_f f + b + e_k), without joining z and f
         tokens = F.linear(z, weight_z) + (point_linear(features, weight_f, self.to_token.bias)[..., None, :] + self.token_embedding)
         tokens = tokens.reshape(-1, self.tokens, self.output_size)
         if self.form in ("self", "single_token"):

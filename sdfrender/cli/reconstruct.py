@@ -12,7 +12,7 @@ from sdfrender.data.splits import split_name_argument
 from sdfrender.experiment.layout import tag_problem
 from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, schedule_levels
 from sdfrender.utils.option_types import checked_text, integer, number
-from sdfrender_model.fitting import FitSpec
+from sdfrender_model.fitting import FREE_SPACE_DISTANCE, FitSpec
 
 
 def add_parser(commands) -> None:
@@ -59,7 +59,7 @@ def add_parser(commands) -> None:
                         f"(default: {fit_defaults.samples})")
     fitter.add_argument("--lr", type=number(above=0), default=fit_defaults.lr, help=f"--input sdf or points: learning rate, > 0 (default: {fit_defaults.lr:g})")
     fitter.add_argument("--free-space", type=number(minimum=0, maximum=0.9), default=fit_defaults.free_space,
-                        help="--input sdf: share of each iteration's samples drawn from those farther than 0.05 "
+                        help=f"--input sdf: share of each iteration's samples drawn from those farther than {FREE_SPACE_DISTANCE:g} "
                         "from the surface, in [0, 0.9]; the rest as DeepSDF draws them. 0.3 removed most spurious parts of "
                         "a locally-conditioned model's fits (docs/benchmarks.md, Ablation) (default: 0, DeepSDF's recipe)")
     fitter.add_argument("--batch", type=integer(minimum=1), default=1,
