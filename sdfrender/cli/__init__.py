@@ -13,11 +13,16 @@ import os
 import sys
 import warnings
 
-# OpenMP threads that wait for work sleep rather than spin: beside another busy process (another job, the
-# other ranks of a torchrun) a thread spinning for a descheduled peer costs the command more than the
-# share of the cores it lost (bench/contention.py). OpenMP reads it when torch loads, so it is set here,
-# at the command boundary, before any command module imports torch; a value the user set is kept.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP threads that wait for work spin briefly, then sleep: 1000 spins of GNU OpenMP (torch's on Linux),
+# the count it takes itself where threads outnumber the cores. Its default of 300000 spins costs a fit beside another busy
+# process (another job, the other ranks of a torchrun) far more than the share of the cores it lost, and
+# sleeping at once (OMP_WAIT_POLICY=PASSIVE) pays a wake-up for each of the sphere tracer's small
+# evaluations, 1.5x the time of a view fit (bench/contention.py). OpenMP reads it when torch loads, so it
+# is set here, at the command boundary, before any command module imports torch; a policy or spin count
+# the user set is kept.
+WAIT_SPINS = "1000"
+if "OMP_WAIT_POLICY" not in os.environ:
+    os.environ.setdefault("GOMP_SPINCOUNT", WAIT_SPINS)
 
 from sdfrender import __version__  # noqa: E402
 from sdfrender.cli import (

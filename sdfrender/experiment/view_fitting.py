@@ -148,22 +148,26 @@ def _draw(targets: list[TargetView], count: int) -> _Rays:
 
 def _traced_depth(model, rays: _Rays, footprint: float) -> torch.Tensor:
     """The rays traced in one wavefront with the current code (no normals: the fit attaches its own)."""
-    from sdfrender.render.sphere_tracer import TraceSettings
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
 
-    image = _trace_code(model, rays.origins, rays.directions, (len(rays.depth), 1), TraceSettings(normals=False).for_pixels(footprint))
+    settings = TraceSettings(normals=False).for_pixels(footprint)
+    image = trace(*_drjit_rays(rays.origins, rays.directions), _evaluator(model), (len(rays.depth), 1), settings).image
     return torch.from_numpy(image.depth.reshape(-1).astype("float64"))
 
 
-def _trace_code(model, origins: torch.Tensor, directions: torch.Tensor, resolution: tuple[int, int], settings):
-    """The :class:`~sdfrender.render.depth_normals.DepthNormals` of rays (N, 3) traced with a copy of the code, without gradients."""
+def _drjit_rays(origins: torch.Tensor, directions: torch.Tensor) -> tuple:
+    """Rays (N, 3) as the tracer's Dr.Jit Vector3f origins and directions."""
     import mitsuba as mi
 
+    return tuple(mi.Vector3f(part.T.float().numpy()) for part in (origins, directions))
+
+
+def _evaluator(model):
+    """The tracer's evaluator of the one-shape ``model``'s current code (an inference copy, without gradients)."""
     from sdfrender.render.evaluators import TorchEvaluator
-    from sdfrender.render.sphere_tracer import trace
     from sdfrender_model.field import ShapeField
 
-    points = [mi.Vector3f(part.T.float().numpy()) for part in (origins, directions)]
-    return trace(*points, TorchEvaluator(ShapeField(model, 0)), resolution, settings).image
+    return TorchEvaluator(ShapeField(model, 0))
 
 
 def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tensor:
@@ -212,18 +216,21 @@ class _PartClock:
 
 def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
     """Per target view, its (target, fitted) :class:`~sdfrender.render.depth_normals.DepthNormals`: the
-    fitted code traced through every pixel of the view."""
+    fitted code traced through every pixel of the views, all views in one wavefront, depth alone (the
+    fitting views show depth and its error; the fitted images carry no normals)."""
     import numpy as np
 
     from sdfrender.render.depth_normals import DepthNormals
-    from sdfrender.render.sphere_tracer import TraceSettings
+    from sdfrender.render.sphere_tracer import TraceSettings, trace_views
 
+    rays = [_drjit_rays(target.origins, target.directions) for target in targets]
+    settings = TraceSettings(normals=False).for_pixels(targets[0].footprint)
+    fitted, _ = trace_views(rays, _evaluator(model), targets[0].resolution, settings)
     pairs = []
-    for target in targets:
+    for target, image in zip(targets, fitted):
         width, height = target.resolution
-        fitted = _trace_code(model, target.origins, target.directions, (width, height), TraceSettings().for_pixels(target.footprint))
         normals = np.nan_to_num(target.normals.numpy()).reshape(height, width, 3).astype(np.float32)
-        pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), fitted))
+        pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), image))
     return pairs
 
 
@@ -232,15 +239,18 @@ def write_fitting_views(folder, pairs: list[tuple]) -> None:
     (:data:`~sdfrender.render.turntable.DEPTH_ERROR_SCALE` as red; magenta where only one has surface) per view."""
     from pathlib import Path
 
-    from sdfrender.render.image_files import depth_preview, error_maps, write_png
-    from sdfrender.render.turntable import DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG
+    import numpy as np
+
+    from sdfrender.render.image_files import depth_preview, error_preview, write_png
+    from sdfrender.render.turntable import DEPTH_ERROR_SCALE
 
     for index, (target, fitted) in enumerate(pairs):
         depths = [image.depth[image.hit] for image in (target, fitted) if image.hit.any()]
         near, far = min(d.min() for d in depths), max(d.max() for d in depths)
         for name, image in (("target", target), ("fitted", fitted)):
             write_png(Path(folder) / f"{index:03d}_{name}.png", depth_preview(image.depth, near, far))
-        write_png(Path(folder) / f"{index:03d}_depth_error.png", error_maps(target, fitted, DEPTH_ERROR_SCALE, NORMAL_ERROR_SCALE_DEG)[0])
+        error = error_preview(np.abs(target.depth - fitted.depth), target.hit & fitted.hit, DEPTH_ERROR_SCALE, target.hit ^ fitted.hit)
+        write_png(Path(folder) / f"{index:03d}_depth_error.png", error)
 
 
 def loss_summary(losses: list[float]) -> dict | None:

@@ -59,7 +59,8 @@ def run_checks() -> list[Check]:
     checks = [
         Check("python", True, f"{platform.python_version()} ({platform.machine()})"),
         Check("torch", True, f"{torch.__version__}, {torch.get_num_threads()} threads (OMP_WAIT_POLICY "
-                             f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}), cuda available: {torch.cuda.is_available()}"),
+                             f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}, GOMP_SPINCOUNT {os.environ.get('GOMP_SPINCOUNT', 'unset')}), "
+                             f"cuda available: {torch.cuda.is_available()}"),
         Check("drjit", True, f"{dr.__version__}, {dr.thread_count()} threads"),
         Check("mitsuba", True, f"{mi.__version__}, variants: {', '.join(mi.variants())}"),
         Check("cpu cores", True, str(os.cpu_count())),

@@ -25,6 +25,7 @@ to pay for evaluating the values near the surface again in fp32
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 
@@ -74,7 +75,8 @@ class TorchEvaluator(SDFEvaluator):
 
     It evaluates inference copies of the field (weight norm folded; a bf16
     copy for marching), so no weight is recomputed or cast per call, in
-    chunks of 4096 points (larger activations cost page faults here)."""
+    chunks of 4096 points (larger activations cost page faults here); a call
+    of fewer points runs on one torch thread (:func:`_one_thread_below`)."""
 
     # torch does the work; between its calls Dr.Jit runs small kernels, and a second Dr.Jit
     # worker only takes a core from torch's threads
@@ -122,10 +124,28 @@ class TorchEvaluator(SDFEvaluator):
         if dr.grad_enabled(points):
             return mi.Float(self._differentiable(points).array)
         dr.eval(points)
-        with torch.no_grad():
+        with torch.no_grad(), _one_thread_below(dr.width(points), self.chunk):
             field = self.precise_field if precise else self.march_field
             values = field.in_chunks(points.torch().T.contiguous(), self.chunk)
         return mi.Float(values)
+
+
+@contextlib.contextmanager
+def _one_thread_below(points: int, threshold: int):
+    """torch on one thread meanwhile where fewer than ``threshold`` points are evaluated. A march ends in
+    many small calls (a view fit's trace makes about 72 an iteration, most of them of fewer than 1024
+    points): in each, a second thread costs a wake-up (the commands let waiting threads sleep after a short
+    spin), and beside a busy process a wait for a descheduled peer, for little work to share
+    (bench/HISTORY.md, A busy machine)."""
+    threads = torch.get_num_threads()
+    if points >= threshold or threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class CoopVecEvaluator(SDFEvaluator):

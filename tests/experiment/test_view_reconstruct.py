@@ -86,6 +86,36 @@ def test_a_view_fits_code_stays_within_the_training_codes_bound(spot_dataset, bo
     assert norm <= bound * (1 + 1e-6) if bounded else norm > 2 * bound, norm
 
 
+def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(spot_dataset):
+    """fitted_images traces all views in one wavefront: each view's depth is that view's own trace, pixel for
+    pixel, and the learned code of Spot covers the pixels its mesh covers."""
+    import mitsuba as mi
+    import numpy as np
+
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.experiment.view_fitting import fitted_images, mesh_views
+    from sdfrender.render.backend import use_backend
+    from sdfrender.render.evaluators import TorchEvaluator
+    from sdfrender.render.sphere_tracer import TraceSettings, trace
+    from sdfrender_model.checkpoint import load_trained
+    from sdfrender_model.field import ShapeField
+    from sdfrender_model.network import AutoDecoder
+
+    use_backend("cpu")
+    model, shape_ids, spec = load_trained(shipped_experiment())
+    learned = AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(shape_ids.index("cc0/spot"))).eval()
+    targets = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), "fitting", [0, 3, 5])(24)
+    pairs = fitted_images(learned, targets)
+    assert len(pairs) == 3
+    for target, (target_image, fitted) in zip(targets, pairs):
+        rays = [mi.Vector3f(part.T.float().numpy()) for part in (target.origins, target.directions)]
+        alone = trace(*rays, TorchEvaluator(ShapeField(learned, 0)), (24, 24), TraceSettings(normals=False).for_pixels(target.footprint)).image
+        np.testing.assert_allclose(fitted.depth, alone.depth, atol=1e-5)
+        np.testing.assert_array_equal(target_image.depth, target.depth.numpy().reshape(24, 24).astype(np.float32))
+        overlap = (fitted.hit & target_image.hit).sum() / (fitted.hit | target_image.hit).sum()
+        assert overlap > 0.9, overlap
+
+
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
     experiment = tmp_path / "exp"
     install_shipped(experiment)

@@ -134,3 +134,28 @@ def test_grouped_inference_in_the_torch_evaluator_changes_no_image(spot, renders
         assert np.abs(whole.depth - grouped.depth).max() < 1e-4
         assert np.percentile(normal_angles_deg(whole.normals[whole.hit], grouped.normals[whole.hit]), 99.9) < 0.1
     assert decoder.multiply_adds < 0.8 * decoder.dense_multiply_adds
+
+
+@pytest.mark.parametrize("points, one_thread", [(5, True), (4096, False)])
+def test_the_torch_evaluator_runs_small_calls_on_one_thread(spot, monkeypatch, points, one_thread):
+    """A call of fewer points than a chunk evaluates on one torch thread (a march's many small calls gain
+    nothing from a second); a larger one on every thread; the thread count is restored after each."""
+    import mitsuba as mi
+    import torch
+
+    from sdfrender.render.evaluators import TorchEvaluator
+
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)  # a 2-core machine's count, whatever this one has
+    seen = []
+    monkeypatch.setattr(torch, "set_num_threads", seen.append)
+    evaluator = TorchEvaluator(spot)
+    in_chunks = evaluator.precise_field.in_chunks
+
+    def recording(*args):
+        seen.append(("evaluated", args[0].shape[0]))
+        return in_chunks(*args)
+
+    monkeypatch.setattr(evaluator.precise_field, "in_chunks", recording)
+    values = evaluator(mi.Vector3f(np.zeros((3, points), np.float32)))
+    assert len(values) == points
+    assert seen == ([1, ("evaluated", points), 2] if one_thread else [("evaluated", points)])
