@@ -14,12 +14,12 @@ import sys
 import warnings
 
 # OpenMP threads that wait for work spin briefly, then sleep: 1000 spins of GNU OpenMP (torch's on Linux),
-# the count it takes itself where threads outnumber the cores. Its default of 300000 spins costs a fit beside another busy
-# process (another job, the other ranks of a torchrun) far more than the share of the cores it lost, and
-# sleeping at once (OMP_WAIT_POLICY=PASSIVE) pays a wake-up for each of the sphere tracer's small
-# evaluations, 1.5x the time of a view fit (bench/contention.py). OpenMP reads it when torch loads, so it
-# is set here, at the command boundary, before any command module imports torch; a policy or spin count
-# the user set is kept.
+# the count it takes itself where threads outnumber the cores. Its default of 300000 spins costs a fit
+# beside another busy process (another job, the other ranks of a torchrun) far more than the share of the
+# cores it lost, and sleeping at once (OMP_WAIT_POLICY=PASSIVE) paid a wake-up for each parallel region of
+# a view fit's many small steps, 1.9x its time in one (bench/HISTORY.md, A busy machine). OpenMP reads it when
+# torch loads, so it is set here, at the command boundary, before any command module imports torch; a
+# policy or spin count the user set is kept.
 WAIT_SPINS = "1000"
 if "OMP_WAIT_POLICY" not in os.environ:
     os.environ.setdefault("GOMP_SPINCOUNT", WAIT_SPINS)

@@ -239,9 +239,7 @@ def write_fitting_views(folder, pairs: list[tuple]) -> None:
     (:data:`~sdfrender.render.turntable.DEPTH_ERROR_SCALE` as red; magenta where only one has surface) per view."""
     from pathlib import Path
 
-    import numpy as np
-
-    from sdfrender.render.image_files import depth_preview, error_preview, write_png
+    from sdfrender.render.image_files import depth_error_map, depth_preview, write_png
     from sdfrender.render.turntable import DEPTH_ERROR_SCALE
 
     for index, (target, fitted) in enumerate(pairs):
@@ -249,8 +247,7 @@ def write_fitting_views(folder, pairs: list[tuple]) -> None:
         near, far = min(d.min() for d in depths), max(d.max() for d in depths)
         for name, image in (("target", target), ("fitted", fitted)):
             write_png(Path(folder) / f"{index:03d}_{name}.png", depth_preview(image.depth, near, far))
-        error = error_preview(np.abs(target.depth - fitted.depth), target.hit & fitted.hit, DEPTH_ERROR_SCALE, target.hit ^ fitted.hit)
-        write_png(Path(folder) / f"{index:03d}_depth_error.png", error)
+        write_png(Path(folder) / f"{index:03d}_depth_error.png", depth_error_map(target, fitted, DEPTH_ERROR_SCALE))
 
 
 def loss_summary(losses: list[float]) -> dict | None:

@@ -102,8 +102,13 @@ def error_maps(reference, result, depth_scale: float, angle_scale_deg: float) ->
     both, mismatch = reference.hit & result.hit, reference.hit ^ result.hit
     angles = np.zeros(both.shape)
     angles[both] = normal_angles_deg(reference.normals[both], result.normals[both])
-    return (error_preview(np.abs(reference.depth - result.depth), both, depth_scale, mismatch),
-            error_preview(angles, both, angle_scale_deg, mismatch))
+    return depth_error_map(reference, result, depth_scale), error_preview(angles, both, angle_scale_deg, mismatch)
+
+
+def depth_error_map(reference, result, scale: float) -> np.ndarray:
+    """The depth error preview of two :class:`DepthNormals` over pixels hit in both; magenta where only
+    one is hit (for images without normals, such as a view fit's)."""
+    return error_preview(np.abs(reference.depth - result.depth), reference.hit & result.hit, scale, reference.hit ^ result.hit)
 
 
 def error_preview(error: np.ndarray, valid: np.ndarray, scale: float, mismatch: np.ndarray | None = None) -> np.ndarray:
