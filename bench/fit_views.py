@@ -16,7 +16,7 @@ march, no gradients), attach (the differentiable images' forward pass),
 backward and optimizer step.
 
     python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
-        [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--code-regularization 1e-4] [--unbounded-code]
+        [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--march-steps 40] [--code-regularization 1e-4] [--unbounded-code]
         [--resolution 128] [--no-baseline]
 """
 
@@ -58,6 +58,7 @@ def main() -> None:
     parser.add_argument("--code-regularization", type=float, default=defaults.code_regularization)
     parser.add_argument("--unbounded-code", action="store_true", help="let the code leave training's code_max_norm")
     parser.add_argument("--resolution", type=int, default=128, help="marching-cubes cells per axis of both meshes")
+    parser.add_argument("--march-steps", type=int, default=defaults.march_steps, help="the march's steps per ray in a fit's trace")
     parser.add_argument("--no-baseline", action="store_true", help="view fits only")
     args = parser.parse_args()
     use_backend("auto")
@@ -66,10 +67,11 @@ def main() -> None:
     levels = schedule_levels(args.schedule)
     fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                       rays_per_view=args.rays_per_view, code_regularization=args.code_regularization,
-                      bounded_code=not args.unbounded_code)
+                      bounded_code=not args.unbounded_code, march_steps=args.march_steps)
     precision = default_precision()
     print(f"view fit: {args.views} views of rig {fit.rig!r}, schedule {args.schedule}, "
-          f"{args.rays_per_view or 'all'} rays per view and iteration, code regularization {fit.code_regularization}"
+          f"{args.rays_per_view or 'all'} rays per view and iteration, at most {fit.march_steps} march steps a ray, "
+          f"code regularization {fit.code_regularization}"
           f"{'' if fit.bounded_code else ', the code unbounded'}; baseline: SDF-sample fit, "
           f"{FitSpec().iterations} iterations, {precision}; meshes at N = {args.resolution}")
     print(f"{'shape':<24}{'views s':>9}{'chamfer':>10}{'sdf s':>8}{'chamfer':>10}{'ratio':>8}")

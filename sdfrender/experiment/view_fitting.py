@@ -2,7 +2,8 @@
 
 The network stays frozen; the code (and, for locally-conditioned models, the shape's MLP) is fitted with
 Adam to the images of a set of cameras, coarse to fine: the views are rendered again and fitted at each
-resolution of ``ViewFitSpec.levels`` in turn (DIST uses an image pyramid the same way). Each iteration
+resolution of ``ViewFitSpec.levels`` in turn (DIST uses an image pyramid the same way), the learning rate
+falling on a half cosine within each level (:func:`level_learning_rate`). Each iteration
 traces every view with the current code (:mod:`sdfrender.render.sphere_tracer`, without gradients) and
 attaches its images to the code (:mod:`sdfrender.render.differentiable`); the loss is
 
@@ -18,6 +19,7 @@ gradient has no derivative with respect to its code (sdfrender.render.differenti
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from contextlib import contextmanager
@@ -36,13 +38,19 @@ class ViewFitSpec:
     rig: str = "fitting"  # the views (reconstruct --input views renders the dataset's mesh over them) ...
     images: str = ""  # ... or a folder of the user's own images of each shape (sdfrender.experiment.view_images)
     views: int = 0  # the rig's first this many frames; 0: all of them
-    lr: float = 5e-3
+    lr: float = 5e-3  # Adam's learning rate at the start of each level ...
+    lr_floor: float = 0.1  # ... falling on a half cosine to this share of it at the level's last iteration
     depth_weight: float = 10.0  # DIST's weights: depth 10, normal 5, silhouette 1
     normal_weight: float = 5.0
     silhouette_weight: float = 1.0
     code_regularization: float = 1e-4
     bounded_code: bool = True  # the code kept within training's code_max_norm, where the training codes lie
     rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
+    # the march's steps per ray (rendering's: 128). After 40 steps about 2% of a fit's rays are still marching,
+    # grazing a silhouette at minimum steps, and each of their next steps is a network call of a few points;
+    # cut off, they count as misses, as the tracer counts any ray still marching after its max_steps (pixels
+    # finer than the shipped rigs' take proportionally more, TraceSettings.for_pixels)
+    march_steps: int = 40
     seed: int = 0
 
     def with_losses(self, terms: set[str]) -> "ViewFitSpec":
@@ -100,10 +108,12 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
         bar = tqdm(total=sum(fit.iterations), desc=f"fit {label}", unit="it", disable=not progress, file=sys.stderr)
         for level, iterations in zip(fit.levels, fit.iterations):
             targets = views_at(level)
-            for _ in range(iterations):
+            for iteration in range(iterations):
+                for group in optimizer.param_groups:
+                    group["lr"] = level_learning_rate(fit, iteration, iterations)
                 rays = _draw(targets, fit.rays_per_view)
                 with clock("trace"):
-                    rays.traced = _traced_depth(model, rays, targets[0].footprint)
+                    rays.traced = _traced_depth(model, rays, targets[0].footprint, fit.march_steps)
                 with clock("attach"):
                     loss = _loss(model, rays, fit, targets[0].footprint)
                 with clock("backward"):
@@ -121,6 +131,16 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
 
 
 FIT_PARTS = ("trace", "attach", "backward", "step")  # where a fit iteration's time goes
+
+
+def level_learning_rate(fit: ViewFitSpec, iteration: int, iterations: int) -> float:
+    """The learning rate of a level's ``iteration`` (from 0) of ``iterations``: a half cosine from ``fit.lr``
+    at the first to ``fit.lr * fit.lr_floor`` at the last, starting again at each level. Each iteration's loss
+    is a draw of a few pixels per view, so at a constant rate the code keeps wandering about the level's best
+    and ends wherever the last draws took it; the falling rate settles it (bench/HISTORY.md has the Chamfer
+    of both)."""
+    progress = iteration / max(1, iterations - 1)
+    return fit.lr * (fit.lr_floor + (1 - fit.lr_floor) * (1 + math.cos(math.pi * progress)) / 2)
 
 
 def _finite(loss: torch.Tensor, parameters) -> bool:
@@ -146,11 +166,12 @@ def _draw(targets: list[TargetView], count: int) -> _Rays:
                    for name in ("origins", "directions", "depth", "normals")))
 
 
-def _traced_depth(model, rays: _Rays, footprint: float) -> torch.Tensor:
-    """The rays traced in one wavefront with the current code (no normals: the fit attaches its own)."""
+def _traced_depth(model, rays: _Rays, footprint: float, march_steps: int) -> torch.Tensor:
+    """The rays traced in one wavefront with the current code, ``march_steps`` steps each at most (for
+    pixels of the shipped rigs' size; no normals: the fit attaches its own)."""
     from sdfrender.render.sphere_tracer import TraceSettings, trace
 
-    settings = TraceSettings(normals=False).for_pixels(footprint)
+    settings = TraceSettings(normals=False, max_steps=march_steps).for_pixels(footprint)
     image = trace(*_drjit_rays(rays.origins, rays.directions), _evaluator(model), (len(rays.depth), 1), settings).image
     return torch.from_numpy(image.depth.reshape(-1).astype("float64"))
 
@@ -217,15 +238,19 @@ class _PartClock:
 def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
     """Per target view, its (target, fitted) :class:`~sdfrender.render.depth_normals.DepthNormals`: the
     fitted code traced through every pixel of the views, all views in one wavefront, depth alone (the
-    fitting views show depth and its error; the fitted images carry no normals)."""
+    fitting views show depth and its error; the fitted images carry no normals), through the code's
+    empty-space grid as ``render`` traces (for 8 views at 128^2 of an airplane: grid and trace 2.0 s,
+    the trace without a grid 6.1 s; bench/HISTORY.md)."""
     import numpy as np
 
     from sdfrender.render.depth_normals import DepthNormals
+    from sdfrender.render.evaluators import prepare_for_tracing
     from sdfrender.render.sphere_tracer import TraceSettings, trace_views
 
     rays = [_drjit_rays(target.origins, target.directions) for target in targets]
     settings = TraceSettings(normals=False).for_pixels(targets[0].footprint)
-    fitted, _ = trace_views(rays, _evaluator(model), targets[0].resolution, settings)
+    evaluator = _evaluator(model)
+    fitted, _ = trace_views(rays, evaluator, targets[0].resolution, settings, prepare_for_tracing(evaluator))
     pairs = []
     for target, image in zip(targets, fitted):
         width, height = target.resolution

@@ -86,16 +86,63 @@ def test_a_view_fits_code_stays_within_the_training_codes_bound(spot_dataset, bo
     assert norm <= bound * (1 + 1e-6) if bounded else norm > 2 * bound, norm
 
 
+def test_each_levels_learning_rate_falls_on_a_half_cosine_and_starts_again_at_the_next(spot_dataset, monkeypatch):
+    """Adam steps at fit.lr at a level's first iteration, fit.lr * fit.lr_floor at its last, half-way between
+    at its middle, and at fit.lr again at the next level's first."""
+    import torch
+
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
+    from sdfrender.render.backend import use_backend
+    from sdfrender_model.checkpoint import load_trained
+
+    use_backend("cpu")
+    model, _, spec = load_trained(shipped_experiment())
+    rates, step = [], torch.optim.Adam.step
+
+    def recording_step(optimizer, *args, **kwargs):
+        rates.append(optimizer.param_groups[0]["lr"])
+        return step(optimizer, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
+    fit = ViewFitSpec(levels=(16, 16), iterations=(3, 5), lr=1e-2, lr_floor=0.1)
+    fit_views(model.network, spec.training, mean_codes(model), mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0, 1]), fit)
+    assert rates == pytest.approx([1e-2, 5.5e-3, 1e-3, 1e-2, 1e-2 * (0.1 + 0.9 * (1 + 2 ** -0.5) / 2), 5.5e-3,
+                                   1e-2 * (0.1 + 0.9 * (1 - 2 ** -0.5) / 2), 1e-3]), rates
+
+
+def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatch):
+    import sdfrender.render.sphere_tracer as sphere_tracer
+    from sdfrender.data.dataset_layout import DatasetLayout
+    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
+    from sdfrender.render.backend import use_backend
+    from sdfrender_model.checkpoint import load_trained
+
+    use_backend("cpu")
+    model, _, spec = load_trained(shipped_experiment())
+    steps, trace = [], sphere_tracer.trace
+
+    def recording_trace(*args, **kwargs):
+        result = trace(*args, **kwargs)
+        steps.append(args[4].max_steps)
+        return result
+
+    monkeypatch.setattr(sphere_tracer, "trace", recording_trace)
+    fit = ViewFitSpec(levels=(16,), iterations=(2,))
+    fit_views(model.network, spec.training, mean_codes(model), mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0]), fit)
+    assert steps == [fit.march_steps] * 2 and fit.march_steps < sphere_tracer.TraceSettings().max_steps
+
+
 def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(spot_dataset):
-    """fitted_images traces all views in one wavefront: each view's depth is that view's own trace, pixel for
-    pixel, and the learned code of Spot covers the pixels its mesh covers."""
+    """fitted_images traces all views in one wavefront: each view's depth is that view's own trace (through
+    the same empty-space grid), pixel for pixel, and the learned code of Spot covers the pixels its mesh covers."""
     import mitsuba as mi
     import numpy as np
 
     from sdfrender.data.dataset_layout import DatasetLayout
     from sdfrender.experiment.view_fitting import fitted_images, mesh_views
     from sdfrender.render.backend import use_backend
-    from sdfrender.render.evaluators import TorchEvaluator
+    from sdfrender.render.evaluators import TorchEvaluator, prepare_for_tracing
     from sdfrender.render.sphere_tracer import TraceSettings, trace
     from sdfrender_model.checkpoint import load_trained
     from sdfrender_model.field import ShapeField
@@ -107,9 +154,11 @@ def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(sp
     targets = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), "fitting", [0, 3, 5])(24)
     pairs = fitted_images(learned, targets)
     assert len(pairs) == 3
+    evaluator = TorchEvaluator(ShapeField(learned, 0))
+    grid = prepare_for_tracing(evaluator)
     for target, (target_image, fitted) in zip(targets, pairs):
         rays = [mi.Vector3f(part.T.float().numpy()) for part in (target.origins, target.directions)]
-        alone = trace(*rays, TorchEvaluator(ShapeField(learned, 0)), (24, 24), TraceSettings(normals=False).for_pixels(target.footprint)).image
+        alone = trace(*rays, evaluator, (24, 24), TraceSettings(normals=False).for_pixels(target.footprint), grid).image
         np.testing.assert_allclose(fitted.depth, alone.depth, atol=1e-5)
         np.testing.assert_array_equal(target_image.depth, target.depth.numpy().reshape(24, 24).astype(np.float32))
         overlap = (fitted.hit & target_image.hit).sum() / (fitted.hit | target_image.hit).sum()
@@ -152,7 +201,7 @@ def torus_dataset(tmp_path_factory):
 def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_codes_chamfer(torus_dataset, mutation, monkeypatch):
     """The torus's 8 fitting views, fitted from the shipped model's mean code with reconstruct's defaults, mesh
     within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped the
-    fit does not. (Without the silhouette term it still does, 1.13x: its own test is
+    fit does not. (Without the silhouette term it still does, 1.28x: its own test is
     tests/render/test_differentiable.py's, which grows a too-small sphere and shrinks a too-large one.)"""
     import sdfrender.render.differentiable
     from sdfrender.data.dataset_layout import DatasetLayout
