@@ -112,6 +112,7 @@ def test_each_levels_learning_rate_falls_on_a_half_cosine_and_starts_again_at_th
 
 
 def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatch):
+    """Every iteration's trace runs with the fit's march_steps as its max_steps, fewer than rendering's."""
     import sdfrender.render.sphere_tracer as sphere_tracer
     from sdfrender.data.dataset_layout import DatasetLayout
     from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
