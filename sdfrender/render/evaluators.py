@@ -133,10 +133,9 @@ class TorchEvaluator(SDFEvaluator):
 @contextlib.contextmanager
 def _one_thread_below(points: int, threshold: int):
     """torch on one thread meanwhile where fewer than ``threshold`` points are evaluated. A march ends in
-    many small calls (a view fit's trace makes about 72 an iteration, most of them of fewer than 1024
-    points): in each, a second thread costs a wake-up (the commands let waiting threads sleep after a short
-    spin), and beside a busy process a wait for a descheduled peer, for little work to share
-    (bench/HISTORY.md, A busy machine)."""
+    many small calls (most of a view fit's trace calls are of fewer than 1024 points): in each, a second
+    thread costs a wake-up (the commands let waiting threads sleep after a short spin), and beside a busy
+    process a wait for a descheduled peer, for little work to share (bench/HISTORY.md, A busy machine)."""
     threads = torch.get_num_threads()
     if points >= threshold or threads == 1:
         yield

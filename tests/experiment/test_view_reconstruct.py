@@ -66,22 +66,35 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     assert depth_only["shapes"]["cc0/spot"]["fit_losses"]["first"] < summary["first"]
 
 
-@pytest.mark.parametrize("bounded", [True, False])
-def test_a_view_fits_code_stays_within_the_training_codes_bound(spot_dataset, bounded):
-    """A view fit keeps the code within training's code_max_norm, where the training codes lie (and as
-    ``evaluate`` reads it); steps of Adam at learning rate 1 from just inside the bound would leave it."""
+def fit_spot(spot_dataset, fit, frames: list[int], start_codes=None):
+    """``fit_views`` of the shipped model to Spot's ``frames`` of the fitting rig, from ``start_codes``
+    (default: the mean code); the fitted one-shape model, its losses and the trained spec."""
     from sdfrender.data.dataset_layout import DatasetLayout
-    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
+    from sdfrender.experiment.view_fitting import fit_views, mean_codes, mesh_views
     from sdfrender.render.backend import use_backend
     from sdfrender_model.checkpoint import load_trained
 
     use_backend("cpu")
     model, _, spec = load_trained(shipped_experiment())
-    start = mean_codes(model)
-    bound = spec.training.code_max_norm
-    start["latent.weight"] = start["latent.weight"] * (0.99 * bound / start["latent.weight"].norm())
+    start = mean_codes(model) if start_codes is None else start_codes(mean_codes(model), spec)
+    views = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, frames)
+    fitted, losses = fit_views(model.network, spec.training, start, views, fit)
+    return fitted, losses, spec
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_a_view_fits_code_stays_within_the_training_codes_bound(spot_dataset, bounded):
+    """A view fit keeps the code within training's code_max_norm, where the training codes lie (and as
+    ``evaluate`` reads it); steps of Adam at learning rate 1 from just inside the bound would leave it."""
+    from sdfrender.experiment.view_fitting import ViewFitSpec
+
+    def near_the_bound(codes, spec):
+        latent = codes["latent.weight"]
+        return codes | {"latent.weight": latent * (0.99 * spec.training.code_max_norm / latent.norm())}
+
     fit = ViewFitSpec(levels=(16,), iterations=(3,), lr=1.0, bounded_code=bounded)
-    fitted, _ = fit_views(model.network, spec.training, start, mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0, 1]), fit)
+    fitted, _, spec = fit_spot(spot_dataset, fit, [0, 1], near_the_bound)
+    bound = spec.training.code_max_norm
     norm = fitted.codes.latent.weight.detach().norm().item()
     assert norm <= bound * (1 + 1e-6) if bounded else norm > 2 * bound, norm
 
@@ -91,13 +104,8 @@ def test_each_levels_learning_rate_falls_on_a_half_cosine_and_starts_again_at_th
     at its middle, and at fit.lr again at the next level's first."""
     import torch
 
-    from sdfrender.data.dataset_layout import DatasetLayout
-    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
-    from sdfrender.render.backend import use_backend
-    from sdfrender_model.checkpoint import load_trained
+    from sdfrender.experiment.view_fitting import ViewFitSpec
 
-    use_backend("cpu")
-    model, _, spec = load_trained(shipped_experiment())
     rates, step = [], torch.optim.Adam.step
 
     def recording_step(optimizer, *args, **kwargs):
@@ -105,8 +113,7 @@ def test_each_levels_learning_rate_falls_on_a_half_cosine_and_starts_again_at_th
         return step(optimizer, *args, **kwargs)
 
     monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
-    fit = ViewFitSpec(levels=(16, 16), iterations=(3, 5), lr=1e-2, lr_floor=0.1)
-    fit_views(model.network, spec.training, mean_codes(model), mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0, 1]), fit)
+    fit_spot(spot_dataset, ViewFitSpec(levels=(16, 16), iterations=(3, 5), lr=1e-2, lr_floor=0.1), [0, 1])
     assert rates == pytest.approx([1e-2, 5.5e-3, 1e-3, 1e-2, 1e-2 * (0.1 + 0.9 * (1 + 2 ** -0.5) / 2), 5.5e-3,
                                    1e-2 * (0.1 + 0.9 * (1 - 2 ** -0.5) / 2), 1e-3]), rates
 
@@ -114,13 +121,8 @@ def test_each_levels_learning_rate_falls_on_a_half_cosine_and_starts_again_at_th
 def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatch):
     """Every iteration's trace runs with the fit's march_steps as its max_steps, fewer than rendering's."""
     import sdfrender.render.sphere_tracer as sphere_tracer
-    from sdfrender.data.dataset_layout import DatasetLayout
-    from sdfrender.experiment.view_fitting import ViewFitSpec, fit_views, mean_codes, mesh_views
-    from sdfrender.render.backend import use_backend
-    from sdfrender_model.checkpoint import load_trained
+    from sdfrender.experiment.view_fitting import ViewFitSpec
 
-    use_backend("cpu")
-    model, _, spec = load_trained(shipped_experiment())
     steps, trace = [], sphere_tracer.trace
 
     def recording_trace(*args, **kwargs):
@@ -130,7 +132,7 @@ def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatc
 
     monkeypatch.setattr(sphere_tracer, "trace", recording_trace)
     fit = ViewFitSpec(levels=(16,), iterations=(2,))
-    fit_views(model.network, spec.training, mean_codes(model), mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, [0]), fit)
+    fit_spot(spot_dataset, fit, [0])
     assert steps == [fit.march_steps] * 2 and fit.march_steps < sphere_tracer.TraceSettings().max_steps
 
 
