@@ -108,14 +108,15 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
         bar = tqdm(total=sum(fit.iterations), desc=f"fit {label}", unit="it", disable=not progress, file=sys.stderr)
         for level, iterations in zip(fit.levels, fit.iterations):
             targets = views_at(level)
+            footprint = min(target.footprint for target in targets)  # the finest view's pixels set the steps
             for iteration in range(iterations):
                 for group in optimizer.param_groups:
                     group["lr"] = level_learning_rate(fit, iteration, iterations)
                 rays = _draw(targets, fit.rays_per_view)
                 with clock("trace"):
-                    rays.traced = _traced_depth(model, rays, targets[0].footprint, fit.march_steps)
+                    rays.traced = _traced_depth(model, rays, footprint, fit.march_steps)
                 with clock("attach"):
-                    loss = _loss(model, rays, fit, targets[0].footprint)
+                    loss = _loss(model, rays, fit, footprint)
                 with clock("backward"):
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
@@ -237,25 +238,29 @@ class _PartClock:
 
 def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
     """Per target view, its (target, fitted) :class:`~sdfrender.render.depth_normals.DepthNormals`: the
-    fitted code traced through every pixel of the views, all views in one wavefront, depth alone (the
-    fitting views show depth and its error; the fitted images carry no normals), through the code's
-    empty-space grid as ``render`` traces (for 8 views at 128^2 of an airplane: grid and trace 2.0 s,
-    the trace without a grid 6.1 s; bench/HISTORY.md)."""
+    fitted code traced through every pixel of the views, the views of one size and pixel footprint in one
+    wavefront (a user's cameras may differ), depth alone (the fitting views show depth and its error; the
+    fitted images carry no normals), through the code's empty-space grid as ``render`` traces (for 8 views
+    at 128^2 of an airplane: grid and trace 2.0 s, the trace without a grid 6.1 s; bench/HISTORY.md)."""
     import numpy as np
 
     from sdfrender.render.depth_normals import DepthNormals
     from sdfrender.render.evaluators import prepare_for_tracing
     from sdfrender.render.sphere_tracer import TraceSettings, trace_views
 
-    rays = [_drjit_rays(target.origins, target.directions) for target in targets]
-    settings = TraceSettings(normals=False).for_pixels(targets[0].footprint)
     evaluator = _evaluator(model)
-    fitted, _ = trace_views(rays, evaluator, targets[0].resolution, settings, prepare_for_tracing(evaluator))
+    grid = prepare_for_tracing(evaluator)
+    fitted = {}
+    for resolution, footprint in dict.fromkeys((target.resolution, target.footprint) for target in targets):
+        group = [index for index, target in enumerate(targets) if (target.resolution, target.footprint) == (resolution, footprint)]
+        rays = [_drjit_rays(targets[index].origins, targets[index].directions) for index in group]
+        images, _ = trace_views(rays, evaluator, resolution, TraceSettings(normals=False).for_pixels(footprint), grid)
+        fitted.update(zip(group, images))
     pairs = []
-    for target, image in zip(targets, fitted):
+    for index, target in enumerate(targets):
         width, height = target.resolution
         normals = np.nan_to_num(target.normals.numpy()).reshape(height, width, 3).astype(np.float32)
-        pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), image))
+        pairs.append((DepthNormals(target.depth.numpy().reshape(height, width).astype(np.float32), normals), fitted[index]))
     return pairs
 
 

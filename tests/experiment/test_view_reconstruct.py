@@ -137,8 +137,9 @@ def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatc
 
 
 def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(spot_dataset):
-    """fitted_images traces all views in one wavefront: each view's depth is that view's own trace (through
-    the same empty-space grid), pixel for pixel, and the learned code of Spot covers the pixels its mesh covers."""
+    """fitted_images traces the views of one size in one wavefront: each view's depth is that view's own trace
+    (through the same empty-space grid, at its own size), pixel for pixel, and the learned code of Spot covers
+    the pixels its mesh covers."""
     import mitsuba as mi
     import numpy as np
 
@@ -154,16 +155,18 @@ def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(sp
     use_backend("cpu")
     model, shape_ids, spec = load_trained(shipped_experiment())
     learned = AutoDecoder.one_shape(model.network, spec.training, model.shape_codes(shape_ids.index("cc0/spot"))).eval()
-    targets = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), "fitting", [0, 3, 5])(24)
+    views = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), "fitting", [0, 3, 5])
+    targets = views(24)[:2] + views(20)[2:] + views(24)[2:]  # two sizes, as a user's cameras may have
     pairs = fitted_images(learned, targets)
-    assert len(pairs) == 3
+    assert len(pairs) == 4
     evaluator = TorchEvaluator(ShapeField(learned, 0))
     grid = prepare_for_tracing(evaluator)
     for target, (target_image, fitted) in zip(targets, pairs):
         rays = [mi.Vector3f(part.T.float().numpy()) for part in (target.origins, target.directions)]
-        alone = trace(*rays, evaluator, (24, 24), TraceSettings(normals=False).for_pixels(target.footprint), grid).image
+        alone = trace(*rays, evaluator, target.resolution, TraceSettings(normals=False).for_pixels(target.footprint), grid).image
+        assert fitted.depth.shape == target.resolution[::-1]
         np.testing.assert_allclose(fitted.depth, alone.depth, atol=1e-5)
-        np.testing.assert_array_equal(target_image.depth, target.depth.numpy().reshape(24, 24).astype(np.float32))
+        np.testing.assert_array_equal(target_image.depth, target.depth.numpy().reshape(target.resolution[::-1]).astype(np.float32))
         overlap = (fitted.hit & target_image.hit).sum() / (fitted.hit | target_image.hit).sum()
         assert overlap > 0.9, overlap
 
