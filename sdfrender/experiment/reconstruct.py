@@ -8,7 +8,8 @@ writes ``meshes_original/`` in the mesh's input frame) and
 ``fitting_views/<class>/<id>/`` (view fits: per view the target's and the
 fitted code's depth and their depth error, as PNGs) and ``reconstruct.json``
 (per shape: status or error, the fit's first, final and best loss and the
-iteration of the best, a ``fit_flag`` where the fit looks wrong
+iteration of the best, for a view fit each level's mean loss over its first and
+last iterations, a ``fit_flag`` where the fit looks wrong
 (:mod:`sdfrender.experiment.fit_diagnostics`), seconds for fit and mesh (a shape fitted in a batch
 of ``fit_batch`` shapes: its share of the batch's seconds), SDF evaluations used by meshing and by a dense grid). Every file is written
 atomically and finished shapes are skipped, so a run resumes; temporaries of
@@ -152,7 +153,7 @@ def _reconstruct_shapes(records: Path, shape_ids, layout, dataset, trained, sour
             with atomic_open(layout.code(shape_id)) as handle:
                 torch.save({"codes": fitted.codes.state_dict(), "losses": losses}, handle)
             mesh = extract_mesh(ShapeField(fitted, 0).meshing_sdf(precision, resolution), resolution)
-            summary = loss_summary(losses)
+            summary = loss_summary(losses, list(zip(fit.levels, fit.iterations)) if source == "views" else ())
             flag = fit_flag(summary, source, trained_loss)
             if flag:
                 record["fit_flag"] = flag

@@ -280,12 +280,28 @@ def write_fitting_views(folder, pairs: list[tuple]) -> None:
         write_png(Path(folder) / f"{index:03d}_depth_error.png", depth_error_map(target, fitted, DEPTH_ERROR_SCALE))
 
 
-def loss_summary(losses: list[float]) -> dict | None:
-    """First, final and best loss of a fit and the iteration (from 0) of the best; None for no fit."""
+def loss_summary(losses: list[float], levels: list[tuple[int, int]] = ()) -> dict | None:
+    """First, final and best loss of a fit and the iteration (from 0) of the best; None for no fit. With a
+    view fit's ``levels`` ((resolution, iterations) each, in order), also per level the mean loss of its
+    first and of its last :func:`level_window` iterations (each iteration's loss is of a random draw of
+    pixels, so single iterations are too noisy to compare)."""
     if not losses:
         return None
     best = min(range(len(losses)), key=losses.__getitem__)
-    return {"first": losses[0], "final": losses[-1], "best": losses[best], "best_iteration": best}
+    summary = {"first": losses[0], "final": losses[-1], "best": losses[best], "best_iteration": best}
+    if levels:
+        summary["levels"], start = [], 0
+        for resolution, iterations in levels:
+            part, start = losses[start:start + iterations], start + iterations
+            window = level_window(iterations)
+            summary["levels"].append({"resolution": resolution, "first": sum(part[:window]) / window,
+                                      "final": sum(part[-window:]) / window})
+    return summary
+
+
+def level_window(iterations: int) -> int:
+    """Iterations averaged at each end of a level of ``iterations``: 10, or a quarter of a shorter level."""
+    return min(10, max(1, iterations // 4))
 
 
 def mean_codes(model) -> dict[str, torch.Tensor]:

@@ -49,7 +49,9 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     assert metrics["input"] == "views" and metrics["shapes_ok"] == 1 and metrics["images"]["rig"] == str(rig)
     # the fit's record, its images of what it saw and reached, and the report showing them
     summary = manifest["shapes"]["cc0/spot"]["fit_losses"]
-    assert summary == {"first": losses[0], "final": losses[-1], "best": min(losses), "best_iteration": losses.index(min(losses))}
+    assert summary == {"first": losses[0], "final": losses[-1], "best": min(losses), "best_iteration": losses.index(min(losses)),
+                       "levels": [{"resolution": 16, "first": losses[0], "final": losses[3]},  # levels this short: one
+                                  {"resolution": 24, "first": losses[4], "final": losses[5]}]}  # iteration each end
     assert metrics["shapes"]["cc0/spot"]["fit_losses"] == summary
     for view in ("000", "001"):
         for image in ("target", "fitted", "depth_error"):
