@@ -13,7 +13,8 @@ Thresholds (recorded with every flag, shown in the report):
 - :data:`DIVERGENCE_RATIO`: the final loss above this many times the first (the fit moved away from the
   shape; each iteration's loss is of a random batch, so a fit that barely moves can end a little above
   its start), or a final loss that is not finite;
-- :data:`LEVEL_RISE_RATIO`: a view fit's level whose mean loss over its last iterations is above this many
+- :data:`LEVEL_RISE_RATIO`: a view fit's level of at least :data:`LEVEL_JUDGED_ITERATIONS` iterations (shorter
+  ones average too few draws of pixels) whose mean loss over its last iterations is above this many
   times the mean over its first (:func:`~sdfrender.experiment.view_fitting.loss_summary`). Measured: 0.13-1.34
   in every level of 32 fits of 8 airplanes (8 views with three recipes, and 1 view); 5.0 at the last level of the
   shipped default's box fitted from its views, whose mesh grew to 11.6x the learned code's Chamfer
@@ -28,6 +29,7 @@ from pathlib import Path
 TRAINING_LOSS_RATIO = 3.0
 DIVERGENCE_RATIO = 1.25
 LEVEL_RISE_RATIO = 2.0
+LEVEL_JUDGED_ITERATIONS = 20
 SAMPLE_INPUTS = ("sdf", "points")  # inputs fitted with training's own loss
 
 
@@ -49,7 +51,7 @@ def fit_flag(summary: dict | None, kind: str, trained_loss: float | None) -> str
     if final > DIVERGENCE_RATIO * first:
         return f"diverged: final loss {final:.4g} is {final / first:.2f}x the first, {first:.4g} (flagged above {DIVERGENCE_RATIO:g}x)"
     for level in summary.get("levels", []):
-        if level["final"] > LEVEL_RISE_RATIO * level["first"]:
+        if level["iterations"] >= LEVEL_JUDGED_ITERATIONS and level["final"] > LEVEL_RISE_RATIO * level["first"]:
             return (f"diverged at {level['resolution']}^2: the level's loss rose from {level['first']:.4g} to "
                     f"{level['final']:.4g}, {level['final'] / level['first']:.2f}x (means of its first and last "
                     f"iterations; flagged above {LEVEL_RISE_RATIO:g}x)")

@@ -294,8 +294,8 @@ def loss_summary(losses: list[float], levels: list[tuple[int, int]] = ()) -> dic
         for resolution, iterations in levels:
             part, start = losses[start:start + iterations], start + iterations
             window = level_window(iterations)
-            summary["levels"].append({"resolution": resolution, "first": sum(part[:window]) / window,
-                                      "final": sum(part[-window:]) / window})
+            summary["levels"].append({"resolution": resolution, "iterations": iterations,
+                                      "first": sum(part[:window]) / window, "final": sum(part[-window:]) / window})
     return summary
 
 

@@ -251,18 +251,22 @@ def test_a_fit_ending_far_above_the_training_loss_is_flagged():
 
 def test_a_view_fit_level_whose_loss_rises_is_flagged():
     """Each level's loss is summarized by the means of its first and last iterations (10, or a quarter of a
-    shorter level); a level ending above LEVEL_RISE_RATIO times its start is flagged, though the whole fit
-    ends below its first loss."""
-    from sdfrender.experiment.fit_diagnostics import LEVEL_RISE_RATIO, fit_flag
+    shorter level); a level of at least LEVEL_JUDGED_ITERATIONS ending above LEVEL_RISE_RATIO times its start
+    is flagged, though the whole fit ends below its first loss."""
+    from sdfrender.experiment.fit_diagnostics import LEVEL_JUDGED_ITERATIONS, LEVEL_RISE_RATIO, fit_flag
     from sdfrender.experiment.view_fitting import loss_summary
 
     falling = [1.0 - 0.01 * i for i in range(40)]
     rising = [0.1 * (1 + 0.2 * i) for i in range(20)]  # 0.1 to 0.48: its first 5 average 0.14, its last 5 0.44
     summary = loss_summary(falling + rising, [(32, 40), (64, 20)])
-    assert summary["levels"][0] == {"resolution": 32, "first": pytest.approx(0.955), "final": pytest.approx(0.655)}
-    assert summary["levels"][1] == {"resolution": 64, "first": pytest.approx(0.14), "final": pytest.approx(0.44)}
+    assert summary["levels"] == [
+        {"resolution": 32, "iterations": 40, "first": pytest.approx(0.955), "final": pytest.approx(0.655)},
+        {"resolution": 64, "iterations": 20, "first": pytest.approx(0.14), "final": pytest.approx(0.44)}]
     assert summary["final"] < summary["first"]
     assert fit_flag(summary, "views", None).startswith("diverged at 64^2: the level's loss rose from 0.14 to 0.44, 3.14x")
     slower = loss_summary(falling + [0.14 / LEVEL_RISE_RATIO * 1.01] * 5 + [0.14] * 15, [(32, 40), (64, 20)])
     assert fit_flag(slower, "views", None) is None  # risen within the ratio
     assert fit_flag(loss_summary(falling + rising), "views", None) is None  # without its levels: the whole fit fell
+    short = loss_summary(falling + rising[::2], [(32, 40), (64, 10)])  # 0.1 to 0.46 in fewer iterations than judged
+    assert LEVEL_JUDGED_ITERATIONS > 10 and short["levels"][1]["final"] > LEVEL_RISE_RATIO * short["levels"][1]["first"]
+    assert fit_flag(short, "views", None) is None

@@ -50,8 +50,9 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     # the fit's record, its images of what it saw and reached, and the report showing them
     summary = manifest["shapes"]["cc0/spot"]["fit_losses"]
     assert summary == {"first": losses[0], "final": losses[-1], "best": min(losses), "best_iteration": losses.index(min(losses)),
-                       "levels": [{"resolution": 16, "first": losses[0], "final": losses[3]},  # levels this short: one
-                                  {"resolution": 24, "first": losses[4], "final": losses[5]}]}  # iteration each end
+                       "levels": [{"resolution": 16, "iterations": 4, "first": losses[0], "final": losses[3]},  # levels
+                                  {"resolution": 24, "iterations": 2, "first": losses[4], "final": losses[5]}]}  # this short:
+    # one iteration at each end
     assert metrics["shapes"]["cc0/spot"]["fit_losses"] == summary
     for view in ("000", "001"):
         for image in ("target", "fitted", "depth_error"):
