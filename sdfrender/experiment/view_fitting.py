@@ -48,8 +48,9 @@ class ViewFitSpec:
     rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
     # the march's steps per ray (rendering's: 128). After 40 steps about 2% of a fit's rays are still marching,
     # grazing a silhouette at minimum steps, and each of their next steps is a network call of a few points;
-    # cut off, they count as misses, as the tracer counts any ray still marching after its max_steps (pixels
-    # finer than the shipped rigs' take proportionally more, TraceSettings.for_pixels)
+    # cut off, they count as misses, as the tracer counts any ray still marching after its max_steps, and the
+    # silhouette term pulls them as misses (what that does to a box: docs/tracer.md; pixels finer than the
+    # shipped rigs' take proportionally more steps, TraceSettings.for_pixels)
     march_steps: int = 40
     seed: int = 0
 
@@ -250,9 +251,10 @@ def fitted_images(model, targets: list[TargetView]) -> list[tuple]:
 
     evaluator = _evaluator(model)
     grid = prepare_for_tracing(evaluator)
-    fitted = {}
-    for resolution, footprint in dict.fromkeys((target.resolution, target.footprint) for target in targets):
-        group = [index for index, target in enumerate(targets) if (target.resolution, target.footprint) == (resolution, footprint)]
+    groups, fitted = {}, {}
+    for index, target in enumerate(targets):
+        groups.setdefault((target.resolution, target.footprint), []).append(index)
+    for (resolution, footprint), group in groups.items():
         rays = [_drjit_rays(targets[index].origins, targets[index].directions) for index in group]
         images, _ = trace_views(rays, evaluator, resolution, TraceSettings(normals=False).for_pixels(footprint), grid)
         fitted.update(zip(group, images))

@@ -49,10 +49,10 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     assert metrics["input"] == "views" and metrics["shapes_ok"] == 1 and metrics["images"]["rig"] == str(rig)
     # the fit's record, its images of what it saw and reached, and the report showing them
     summary = manifest["shapes"]["cc0/spot"]["fit_losses"]
+    # levels this short average one iteration at each end
     assert summary == {"first": losses[0], "final": losses[-1], "best": min(losses), "best_iteration": losses.index(min(losses)),
-                       "levels": [{"resolution": 16, "iterations": 4, "first": losses[0], "final": losses[3]},  # levels
-                                  {"resolution": 24, "iterations": 2, "first": losses[4], "final": losses[5]}]}  # this short:
-    # one iteration at each end
+                       "levels": [{"resolution": 16, "iterations": 4, "first": losses[0], "final": losses[3]},
+                                  {"resolution": 24, "iterations": 2, "first": losses[4], "final": losses[5]}]}
     assert metrics["shapes"]["cc0/spot"]["fit_losses"] == summary
     for view in ("000", "001"):
         for image in ("target", "fitted", "depth_error"):
@@ -210,7 +210,7 @@ def torus_dataset(tmp_path_factory):
 def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_codes_chamfer(torus_dataset, mutation, monkeypatch):
     """The torus's 8 fitting views, fitted from the shipped model's mean code with reconstruct's defaults, mesh
     within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped the
-    fit does not. (Without the silhouette term it still does, 1.28x: its own test is
+    fit does not. (Without the silhouette term it still does, 1.28-1.31x: its own test is
     tests/render/test_differentiable.py's, which grows a too-small sphere and shrinks a too-large one.)"""
     import sdfrender.render.differentiable
     from sdfrender.data.dataset_layout import DatasetLayout
