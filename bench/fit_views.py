@@ -13,11 +13,15 @@ x1000, against 30000 of the dataset's surface samples). Prints each shape's
 seconds and Chamfer, the median ratio of the view fits' Chamfer to the
 baseline's, and a view-fit iteration's milliseconds split into trace (the
 march, no gradients), attach (the differentiable images' forward pass),
-backward and optimizer step.
+backward and optimizer step. With --term-gradients, also each loss term's
+share of the fit's steering: per level, the mean over iterations and shapes
+of the norm of each weighted term's gradient with respect to the code, over
+the mean norm of the whole loss's (the extra backward pass per term makes
+those runs' times longer).
 
     python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
         [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--march-steps 40] [--code-regularization 1e-4] [--unbounded-code]
-        [--resolution 128] [--no-baseline]
+        [--resolution 128] [--no-baseline] [--term-gradients] [--silhouette-weight 1] [--seed 0]
 """
 
 from __future__ import annotations
@@ -60,6 +64,9 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=128, help="marching-cubes cells per axis of both meshes")
     parser.add_argument("--march-steps", type=int, default=defaults.march_steps, help="the march's steps per ray in a fit's trace")
     parser.add_argument("--no-baseline", action="store_true", help="view fits only")
+    parser.add_argument("--term-gradients", action="store_true", help="print each loss term's gradient norm per level")
+    parser.add_argument("--silhouette-weight", type=float, default=defaults.silhouette_weight)
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="the seed of the fits' draws of pixels")
     args = parser.parse_args()
     use_backend("auto")
     model, _, spec = load_trained(args.experiment)
@@ -67,19 +74,24 @@ def main() -> None:
     levels = schedule_levels(args.schedule)
     fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                       rays_per_view=args.rays_per_view, code_regularization=args.code_regularization,
-                      bounded_code=not args.unbounded_code, march_steps=args.march_steps)
+                      bounded_code=not args.unbounded_code, march_steps=args.march_steps,
+                      silhouette_weight=args.silhouette_weight, seed=args.seed)
     precision = default_precision()
     print(f"view fit: {args.views} views of rig {fit.rig!r}, schedule {args.schedule}, "
           f"{args.rays_per_view or 'all'} rays per view and iteration, at most {fit.march_steps} march steps a ray, "
-          f"code regularization {fit.code_regularization}"
+          f"code regularization {fit.code_regularization}, silhouette weight {fit.silhouette_weight}, seed {fit.seed}"
           f"{'' if fit.bounded_code else ', the code unbounded'}; baseline: SDF-sample fit, "
           f"{FitSpec().iterations} iterations, {precision}; meshes at N = {args.resolution}")
     print(f"{'shape':<24}{'views s':>9}{'chamfer':>10}{'sdf s':>8}{'chamfer':>10}{'ratio':>8}")
-    rows, timings, iterations = [], {}, 0
+    rows, timings, iterations, term_gradients = [], {}, 0, []
     for shape_id in dataset.split_shapes(args.split)[: args.shapes]:
         start = time.perf_counter()
+        gradients = {} if args.term_gradients else None
         fitted, losses = fit_views(model.network, spec.training, mean_codes(model),
-                                   mesh_views(dataset.mesh(shape_id), fit.rig, list(range(args.views))), fit, timings=timings)
+                                   mesh_views(dataset.mesh(shape_id), fit.rig, list(range(args.views))), fit, timings=timings,
+                                   term_gradients=gradients)
+        if gradients is not None:
+            term_gradients.append(gradients)
         view_chamfer = chamfer(fitted, args.resolution, precision, dataset.surface(shape_id))
         view_s = time.perf_counter() - start
         iterations += len(losses)
@@ -98,6 +110,21 @@ def main() -> None:
           f"{sdf_chamfer:.3f}; median chamfer ratio {view_chamfer / sdf_chamfer:.2f}")
     print("view-fit iteration: " + ", ".join(f"{part} {1000 * timings.get(part, 0.0) / iterations:.0f} ms" for part in FIT_PARTS)
           + f" ({iterations} iterations)")
+    if term_gradients:
+        print_term_gradients(term_gradients, fit)
+
+
+def print_term_gradients(per_shape: list[dict], fit: ViewFitSpec) -> None:
+    """Per level, each term's mean gradient norm (over the level's iterations of every shape) and its ratio
+    to the whole loss's."""
+    print("gradient norm with respect to the code, mean per level (and over the whole loss's):")
+    start = 0
+    for size, count in zip(fit.levels, fit.iterations):
+        means = {name: float(np.mean([norms[start:start + count] for norms in (shape[name] for shape in per_shape)]))
+                 for name in per_shape[0]}
+        print(f"  {size}^2: " + ", ".join(f"{name} {value:.3g} ({value / means['total']:.3f})"
+                                         for name, value in means.items() if name != "total") + f"; total {means['total']:.3g}")
+        start += count
 
 
 def chamfer(fitted, resolution: int, precision: str, surface) -> float:

@@ -10,7 +10,7 @@ from sdfrender.cli.common import (
 )
 from sdfrender.data.splits import split_name_argument
 from sdfrender.experiment.layout import tag_problem
-from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, schedule_levels
+from sdfrender.experiment.view_fitting import LOSS_TERMS, ViewFitSpec, loss_weights, schedule_levels
 from sdfrender.utils.option_types import checked_text, integer, number
 from sdfrender_model.fitting import FREE_SPACE_DISTANCE, FitSpec
 
@@ -48,9 +48,11 @@ def add_parser(commands) -> None:
                         default=",".join(f"{size}:{count}" for size, count in zip(view_defaults.levels, view_defaults.iterations)),
                         help="--input views: image size:iterations per level, coarse to fine "
                         f"(default: {','.join(f'{size}:{count}' for size, count in zip(view_defaults.levels, view_defaults.iterations))})")
+    default_weights = ",".join(f"{term}={getattr(view_defaults, f'{term}_weight'):g}" for term in LOSS_TERMS)
     fitter.add_argument("--losses", type=checked_text(_losses_problem, "losses"), default=",".join(LOSS_TERMS),
-                        help="--input views: the image terms fitted, comma-separated, of depth, normal and silhouette; "
-                        f"the others are left out (default: {','.join(LOSS_TERMS)})")
+                        help="--input views: the image terms fitted, comma-separated, of depth, normal and silhouette, "
+                        "each optionally with its weight (term=weight); the others are left out "
+                        f"(default: {default_weights}, DIST's weights)")
     fitter.add_argument("--iterations", type=integer(minimum=1), default=fit_defaults.iterations,
                         help=f"--input sdf or points: Adam iterations, at least 1; lr drops 10x half-way (--input views: "
                         f"--schedule) (default: {fit_defaults.iterations})")
@@ -83,9 +85,9 @@ def add_parser(commands) -> None:
 
 
 def _losses_problem(text) -> str | None:
-    terms = text.split(",")
-    if not terms or any(term not in LOSS_TERMS for term in terms) or len(set(terms)) != len(terms):
-        return f"one or more of {', '.join(LOSS_TERMS)}, comma-separated, each once"
+    if loss_weights(text) is None:
+        return (f"one or more of {', '.join(LOSS_TERMS)}, comma-separated, each once, each optionally with a weight "
+                "above 0, e.g. depth,normal,silhouette=10")
     return None
 
 
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         levels = schedule_levels(args.schedule)
         fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                           rig=args.rig, images=str(args.images.resolve()) if args.images else "", views=args.views or 0,
-                          rays_per_view=args.rays_per_view).with_losses(set(args.losses.split(",")))
+                          rays_per_view=args.rays_per_view).with_losses(loss_weights(args.losses))
     else:
         fit = FitSpec(iterations=args.iterations, samples=args.samples, lr=args.lr, lr_drop_at=args.iterations // 2,
                       precision=precision, free_space=args.free_space)

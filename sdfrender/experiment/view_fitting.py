@@ -48,15 +48,15 @@ class ViewFitSpec:
     rays_per_view: int = 256  # pixels of each view per iteration, drawn at random; 0: all of them
     # the march's steps per ray (rendering's: 128). After 40 steps about 2% of a fit's rays are still marching,
     # grazing a silhouette at minimum steps, and each of their next steps is a network call of a few points;
-    # cut off, they count as misses, as the tracer counts any ray still marching after its max_steps, and the
-    # silhouette term pulls them as misses (what that does to a box: docs/tracer.md; pixels finer than the
-    # shipped rigs' take proportionally more steps, TraceSettings.for_pixels)
+    # cut off, they count as misses, as the tracer counts any ray still marching after its max_steps (pixels
+    # finer than the shipped rigs' take proportionally more steps, TraceSettings.for_pixels)
     march_steps: int = 40
     seed: int = 0
 
-    def with_losses(self, terms: set[str]) -> "ViewFitSpec":
-        """The spec with the image terms not in ``terms`` (of :data:`LOSS_TERMS`) left out (weight 0)."""
-        return replace(self, **{f"{term}_weight": 0.0 for term in LOSS_TERMS if term not in terms})
+    def with_losses(self, weights: dict[str, float]) -> "ViewFitSpec":
+        """The spec with the image terms of ``weights`` (of :data:`LOSS_TERMS`) at those weights and the
+        others left out (weight 0)."""
+        return replace(self, **{f"{term}_weight": weights.get(term, 0.0) for term in LOSS_TERMS})
 
 
 LOSS_TERMS = ("depth", "normal", "silhouette")  # the image terms of a view fit (reconstruct --losses)
@@ -74,6 +74,23 @@ class TargetView:
     footprint: float           # a pixel's size at the shape (the rig's), for the normals' spacing
 
 
+def loss_weights(text: str) -> dict[str, float] | None:
+    """The weight of each image term of a ``term[=weight],...`` list (terms of :data:`LOSS_TERMS`, each once,
+    weights finite and above 0; a term without one keeps :class:`ViewFitSpec`'s), or None where it is none."""
+    weights = {}
+    for item in text.split(","):
+        term, equals, number = item.partition("=")
+        if term not in LOSS_TERMS or term in weights:
+            return None
+        try:
+            weights[term] = float(number) if equals else getattr(ViewFitSpec, f"{term}_weight")
+        except ValueError:
+            return None
+        if not (math.isfinite(weights[term]) and weights[term] > 0):
+            return None
+    return weights
+
+
 def schedule_levels(text: str) -> list[tuple[int, int]] | None:
     """The (image size, iterations) levels of a ``size:iterations,...`` schedule, or None where it is none."""
     try:
@@ -86,10 +103,14 @@ def schedule_levels(text: str) -> list[tuple[int, int]] | None:
 
 
 def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], list[TargetView]], fit: ViewFitSpec = ViewFitSpec(),
-              progress: bool = False, label: str = "views", timings: dict | None = None) -> tuple[object, list[float]]:
+              progress: bool = False, label: str = "views", timings: dict | None = None,
+              term_gradients: dict | None = None) -> tuple[object, list[float]]:
     """A one-shape auto-decoder around the frozen ``network`` fitted to ``views_at(resolution)`` for each
     level, starting from ``initial_codes`` (a one-shape codes state); and the loss per iteration.
-    ``timings``, where given, gathers the seconds spent in each part of the iterations (:data:`FIT_PARTS`)."""
+    ``timings``, where given, gathers the seconds spent in each part of the iterations (:data:`FIT_PARTS`);
+    ``term_gradients`` the norm of each weighted term's gradient with respect to the fitted parameters per
+    iteration, a list per term (``code`` and the image terms of nonzero weight) and ``total`` for the whole
+    loss's: how much each term steers the fit (at the cost of a backward pass per term)."""
     from tqdm import tqdm
 
     from sdfrender_model.network import AutoDecoder
@@ -117,10 +138,16 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                 with clock("trace"):
                     rays.traced = _traced_depth(model, rays, footprint, fit.march_steps)
                 with clock("attach"):
-                    loss = _loss(model, rays, fit, footprint)
+                    terms = _loss_terms(model, rays, fit, footprint)
+                    loss = sum(terms.values())
+                if term_gradients is not None:
+                    for name, term in terms.items():
+                        term_gradients.setdefault(name, []).append(_gradient_norm(term, model.codes.parameters()))
                 with clock("backward"):
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
+                if term_gradients is not None:
+                    term_gradients.setdefault("total", []).append(_norm([p.grad for p in model.codes.parameters()]))
                 with clock("step"):
                     if _finite(loss, model.codes.parameters()):  # a degenerate batch leaves the code as it was
                         optimizer.step()
@@ -143,6 +170,16 @@ def level_learning_rate(fit: ViewFitSpec, iteration: int, iterations: int) -> fl
     of both)."""
     progress = iteration / max(1, iterations - 1)
     return fit.lr * (fit.lr_floor + (1 - fit.lr_floor) * (1 + math.cos(math.pi * progress)) / 2)
+
+
+def _gradient_norm(term: torch.Tensor, parameters) -> float:
+    """The norm of ``term``'s gradient with respect to ``parameters`` (the graph kept for the loss's backward)."""
+    return _norm(torch.autograd.grad(term, list(parameters), retain_graph=True, allow_unused=True))
+
+
+def _norm(gradients) -> float:
+    """The norm of a set of gradients taken together (None: no gradient, 0)."""
+    return math.sqrt(sum(float(g.pow(2).sum()) for g in gradients if g is not None))
 
 
 def _finite(loss: torch.Tensor, parameters) -> bool:
@@ -193,8 +230,10 @@ def _evaluator(model):
     return TorchEvaluator(ShapeField(model, 0))
 
 
-def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tensor:
-    """The iteration's loss: the rays' images attached to the code at their traced hits, compared with the targets."""
+def _loss_terms(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> dict[str, torch.Tensor]:
+    """The iteration's loss, term by term, each with its weight: the rays' images attached to the code at
+    their traced hits, compared with the targets (the image terms of nonzero weight, of :data:`LOSS_TERMS`),
+    and ``code``, the code's regularization; the loss is their sum."""
     from sdfrender.render.differentiable import attach
 
     index = torch.zeros(1, dtype=torch.long)
@@ -206,14 +245,14 @@ def _loss(model, rays: _Rays, fit: ViewFitSpec, footprint: float) -> torch.Tenso
     # a term left out (weight 0) costs nothing: no silhouette rays are marched for it
     view = attach(sdf, rays.origins, rays.directions, rays.traced, normal_spacing=footprint / 2,
                   silhouette_rays=target_hit if fit.silhouette_weight else torch.zeros_like(target_hit))
-    loss = fit.code_regularization * model.codes.regularization(index).pow(2).sum()
+    terms = {"code": fit.code_regularization * model.codes.regularization(index).pow(2).sum()}
     if fit.depth_weight:
-        loss = loss + fit.depth_weight * depth_loss(view, rays.depth)
+        terms["depth"] = fit.depth_weight * depth_loss(view, rays.depth)
     if fit.normal_weight:
-        loss = loss + fit.normal_weight * normal_loss(view, rays.normals, target_hit)
+        terms["normal"] = fit.normal_weight * normal_loss(view, rays.normals, target_hit)
     if fit.silhouette_weight:
-        loss = loss + fit.silhouette_weight * silhouette_loss(view, target_hit)
-    return loss
+        terms["silhouette"] = fit.silhouette_weight * silhouette_loss(view, target_hit)
+    return terms
 
 
 def _pixels(target: TargetView, count: int) -> torch.Tensor:

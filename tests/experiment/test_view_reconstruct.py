@@ -69,9 +69,10 @@ def test_a_code_is_fitted_to_views_and_meshed(spot_dataset, tmp_path):
     assert depth_only["shapes"]["cc0/spot"]["fit_losses"]["first"] < summary["first"]
 
 
-def fit_spot(spot_dataset, fit, frames: list[int], start_codes=None):
+def fit_spot(spot_dataset, fit, frames: list[int], start_codes=None, term_gradients=None):
     """``fit_views`` of the shipped model to Spot's ``frames`` of the fitting rig, from ``start_codes``
-    (default: the mean code); the fitted one-shape model, its losses and the trained spec."""
+    (default: the mean code), gathering ``term_gradients`` where given; the fitted one-shape model, its
+    losses and the trained spec."""
     from sdfrender.data.dataset_layout import DatasetLayout
     from sdfrender.experiment.view_fitting import fit_views, mean_codes, mesh_views
     from sdfrender.render.backend import use_backend
@@ -81,7 +82,7 @@ def fit_spot(spot_dataset, fit, frames: list[int], start_codes=None):
     model, _, spec = load_trained(shipped_experiment())
     start = mean_codes(model) if start_codes is None else start_codes(mean_codes(model), spec)
     views = mesh_views(DatasetLayout(spot_dataset).mesh("cc0/spot"), fit.rig, frames)
-    fitted, losses = fit_views(model.network, spec.training, start, views, fit)
+    fitted, losses = fit_views(model.network, spec.training, start, views, fit, term_gradients=term_gradients)
     return fitted, losses, spec
 
 
@@ -139,6 +140,27 @@ def test_a_fits_trace_marches_at_most_march_steps_a_ray(spot_dataset, monkeypatc
     assert steps == [fit.march_steps] * 2 and fit.march_steps < sphere_tracer.TraceSettings().max_steps
 
 
+def test_a_fit_reports_each_terms_gradient_norm_per_iteration(spot_dataset):
+    """term_gradients holds, per iteration, the norm of each weighted term's gradient with respect to the code
+    and of the whole loss's: a term left out has none, the first iteration's silhouette norm doubles with its
+    weight while the others stay (the same code and rays), and the whole is no longer than its parts."""
+    from sdfrender.experiment.view_fitting import ViewFitSpec
+
+    runs = {}
+    for weight in (0.0, 1.0, 2.0):
+        runs[weight] = {}
+        fit_spot(spot_dataset, ViewFitSpec(levels=(16,), iterations=(2,), silhouette_weight=weight), [0, 1], term_gradients=runs[weight])
+    assert set(runs[0.0]) == {"code", "depth", "normal", "total"}
+    assert set(runs[1.0]) == {"code", "depth", "normal", "silhouette", "total"}
+    assert all(len(norms) == 2 for norms in runs[1.0].values())
+    assert runs[2.0]["silhouette"][0] == pytest.approx(2 * runs[1.0]["silhouette"][0], rel=1e-9) and runs[1.0]["silhouette"][0] > 0
+    for name in ("code", "depth", "normal"):
+        assert runs[2.0][name][0] == runs[1.0][name][0] == runs[0.0][name][0]
+    for norms in runs.values():
+        parts = sum(norms[name][0] for name in norms if name != "total")
+        assert 0 < norms["total"][0] <= parts * (1 + 1e-9)
+
+
 def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(spot_dataset):
     """fitted_images traces the views of one size in one wavefront: each view's depth is that view's own trace
     (through the same empty-space grid, at its own size), pixel for pixel, and the learned code of Spot covers
@@ -174,12 +196,25 @@ def test_the_fitting_views_fitted_images_are_the_codes_own_trace_of_each_view(sp
         assert overlap > 0.9, overlap
 
 
+def test_losses_name_the_fitted_terms_and_optionally_their_weights():
+    """``--losses``: a term named keeps DIST's weight unless it carries its own; the terms not named weigh 0."""
+    from sdfrender.experiment.view_fitting import ViewFitSpec, loss_weights
+
+    assert loss_weights("depth,normal,silhouette") == {"depth": 10.0, "normal": 5.0, "silhouette": 1.0}
+    fit = ViewFitSpec().with_losses(loss_weights("silhouette=12.5,depth"))
+    assert (fit.depth_weight, fit.normal_weight, fit.silhouette_weight) == (10.0, 0.0, 12.5)
+    for text in ("depth,depth", "depth,silhouette=0", "normal=-1", "depth=inf", "colour", "depth=", ""):
+        assert loss_weights(text) is None, text
+
+
 def test_bad_view_options_are_refused_before_any_output(tmp_path, capsys):
     experiment = tmp_path / "exp"
     install_shipped(experiment)
     for option, value, named in (("--rig", "no-such-rig", "no-such-rig"), ("--schedule", "16:0", "--schedule"),
                                  ("--views", "0", "--views"), ("--losses", "depth,color", "--losses"),
-                                 ("--losses", "depth,depth", "--losses")):
+                                 ("--losses", "depth,depth", "--losses"), ("--losses", "depth,silhouette=0", "--losses"),
+                                 ("--losses", "normal=x", "--losses"), ("--losses", "depth=", "--losses"),
+                                 ("--losses", "depth=nan", "--losses")):
         status = main(["reconstruct", str(experiment), "--input", "views", "--split", "train", option, value, "--quiet"])
         assert status == 2 and named in capsys.readouterr().err
         assert not (experiment / "reconstructions").exists()
@@ -210,8 +245,9 @@ def torus_dataset(tmp_path_factory):
 def test_a_training_shape_is_recovered_from_its_views_within_2x_the_learned_codes_chamfer(torus_dataset, mutation, monkeypatch):
     """The torus's 8 fitting views, fitted from the shipped model's mean code with reconstruct's defaults, mesh
     within 2x the Chamfer of the code training learned (both at 128^3); with the gradients' sign flipped the
-    fit does not. (Without the silhouette term it still does, 1.28-1.31x: its own test is
-    tests/render/test_differentiable.py's, which grows a too-small sphere and shrinks a too-large one.)"""
+    fit does not. (Without the silhouette term it still does, 1.28-1.31x: the term's gradient is 0.1-0.4% of the
+    whole loss's in this fit, docs/tracer.md. Its own test is tests/render/test_differentiable.py's, which grows
+    a too-small sphere and shrinks a too-large one.)"""
     import sdfrender.render.differentiable
     from sdfrender.data.dataset_layout import DatasetLayout
     from sdfrender.data.mesh_loading import TriangleMesh
