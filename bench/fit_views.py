@@ -21,7 +21,7 @@ those runs' times longer).
 
     python bench/fit_views.py EXP [--data DATA] [--split test] [--shapes 8] [--views 8]
         [--schedule 32:60,64:60,128:40] [--rays-per-view 256] [--march-steps 40] [--code-regularization 1e-4] [--unbounded-code]
-        [--resolution 128] [--no-baseline] [--term-gradients] [--silhouette-weight 1] [--seed 0]
+        [--resolution 128] [--no-baseline] [--term-gradients] [--losses depth,normal,silhouette] [--seed 0]
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from sdfrender.data.mesh_loading import TriangleMesh  # noqa: E402
 from sdfrender.eval.evaluate import mesh_scores  # noqa: E402
 from sdfrender.experiment.layout import experiment_dataset  # noqa: E402
 from sdfrender.experiment.view_fitting import (  # noqa: E402
-    FIT_PARTS, ViewFitSpec, fit_views, mean_codes, mesh_views, schedule_levels,
+    FIT_PARTS, LOSS_TERMS, ViewFitSpec, fit_views, loss_weights, mean_codes, mesh_views, schedule_levels,
 )
 from sdfrender.render.backend import use_backend  # noqa: E402
 from sdfrender_model.checkpoint import load_trained  # noqa: E402
@@ -65,9 +65,13 @@ def main() -> None:
     parser.add_argument("--march-steps", type=int, default=defaults.march_steps, help="the march's steps per ray in a fit's trace")
     parser.add_argument("--no-baseline", action="store_true", help="view fits only")
     parser.add_argument("--term-gradients", action="store_true", help="print each loss term's gradient norm per level")
-    parser.add_argument("--silhouette-weight", type=float, default=defaults.silhouette_weight)
+    parser.add_argument("--losses", default=",".join(LOSS_TERMS),
+                        help="the image terms and their weights, as reconstruct --losses takes them (e.g. depth,normal=1,silhouette)")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="the seed of the fits' draws of pixels")
     args = parser.parse_args()
+    weights = loss_weights(args.losses)
+    if weights is None:
+        parser.error(f"--losses {args.losses!r}: terms of {', '.join(LOSS_TERMS)}, each once, optionally term=weight above 0")
     use_backend("auto")
     model, _, spec = load_trained(args.experiment)
     dataset = experiment_dataset(args.experiment, args.data)
@@ -75,11 +79,12 @@ def main() -> None:
     fit = ViewFitSpec(levels=tuple(size for size, _ in levels), iterations=tuple(count for _, count in levels),
                       rays_per_view=args.rays_per_view, code_regularization=args.code_regularization,
                       bounded_code=not args.unbounded_code, march_steps=args.march_steps,
-                      silhouette_weight=args.silhouette_weight, seed=args.seed)
+                      seed=args.seed).with_losses(weights)
     precision = default_precision()
     print(f"view fit: {args.views} views of rig {fit.rig!r}, schedule {args.schedule}, "
           f"{args.rays_per_view or 'all'} rays per view and iteration, at most {fit.march_steps} march steps a ray, "
-          f"code regularization {fit.code_regularization}, silhouette weight {fit.silhouette_weight}, seed {fit.seed}"
+          f"code regularization {fit.code_regularization}, weights depth {fit.depth_weight:g}, normal "
+          f"{fit.normal_weight:g}, silhouette {fit.silhouette_weight:g}, seed {fit.seed}"
           f"{'' if fit.bounded_code else ', the code unbounded'}; baseline: SDF-sample fit, "
           f"{FitSpec().iterations} iterations, {precision}; meshes at N = {args.resolution}")
     print(f"{'shape':<24}{'views s':>9}{'chamfer':>10}{'sdf s':>8}{'chamfer':>10}{'ratio':>8}")

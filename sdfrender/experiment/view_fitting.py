@@ -141,13 +141,10 @@ def fit_views(network, training, initial_codes: dict, views_at: Callable[[int], 
                     terms = _loss_terms(model, rays, fit, footprint)
                     loss = sum(terms.values())
                 if term_gradients is not None:
-                    for name, term in terms.items():
-                        term_gradients.setdefault(name, []).append(_gradient_norm(term, model.codes.parameters()))
+                    _record_term_gradients(term_gradients, terms, list(model.codes.parameters()))
                 with clock("backward"):
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
-                if term_gradients is not None:
-                    term_gradients.setdefault("total", []).append(_norm([p.grad for p in model.codes.parameters()]))
                 with clock("step"):
                     if _finite(loss, model.codes.parameters()):  # a degenerate batch leaves the code as it was
                         optimizer.step()
@@ -172,14 +169,21 @@ def level_learning_rate(fit: ViewFitSpec, iteration: int, iterations: int) -> fl
     return fit.lr * (fit.lr_floor + (1 - fit.lr_floor) * (1 + math.cos(math.pi * progress)) / 2)
 
 
-def _gradient_norm(term: torch.Tensor, parameters) -> float:
-    """The norm of ``term``'s gradient with respect to ``parameters`` (the graph kept for the loss's backward)."""
-    return _norm(torch.autograd.grad(term, list(parameters), retain_graph=True, allow_unused=True))
+def _record_term_gradients(record: dict, terms: dict[str, torch.Tensor], parameters: list[torch.Tensor]) -> None:
+    """Append to ``record`` the norm of each term's gradient with respect to ``parameters`` and, as
+    ``total``, of their sum (the loss's), keeping the graph for the loss's own backward pass."""
+    total = [torch.zeros_like(parameter) for parameter in parameters]
+    for name, term in terms.items():
+        gradients = torch.autograd.grad(term, parameters, retain_graph=True, allow_unused=True)
+        gradients = [torch.zeros_like(p) if g is None else g for g, p in zip(gradients, parameters)]
+        record.setdefault(name, []).append(_norm(gradients))
+        total = [whole + part for whole, part in zip(total, gradients)]
+    record.setdefault("total", []).append(_norm(total))
 
 
-def _norm(gradients) -> float:
-    """The norm of a set of gradients taken together (None: no gradient, 0)."""
-    return math.sqrt(sum(float(g.pow(2).sum()) for g in gradients if g is not None))
+def _norm(gradients: list[torch.Tensor]) -> float:
+    """The norm of a set of gradients taken together."""
+    return math.sqrt(sum(float(g.pow(2).sum()) for g in gradients))
 
 
 def _finite(loss: torch.Tensor, parameters) -> bool:
